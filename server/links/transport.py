@@ -7,14 +7,19 @@ with :func:`serial.serial_for_url` (``/dev/ttyUSB0``, ``/dev/rfcomm0``, ``COM3``
 ``loop://``, ``socket://host:port``, ...) or by a scheme registered with
 :func:`register_url_scheme` (the in-process simulator registers ``sim://NAME``).
 
-Each link runs one reader thread. A port that cannot be opened, raises an error, reaches
+Each link runs one thread that opens its port and reopens it after a fault. A port with a
+file descriptor (a serial device, ``socket://``) is read by the process's one
+:class:`~server.links.port_reader.PortReader` thread, which waits on every port at once
+(``read_in_thread=True`` reads it on the link's own thread instead); others (``loop://``,
+``sim://``) are read on the link's thread. A port that cannot be opened, raises an error, reaches
 end of file, or stays silent longer than ``silence_timeout_s`` while data is expected is
 closed and reopened with exponential backoff until it comes back; other links are not
 involved. Buffers are bounded: reads take at most :data:`READ_CHUNK` bytes, and the
 parser holds at most one incomplete frame.
 
 ``on_message(name, message)`` runs on the reader thread and must return quickly (queue
-the message; do no I/O): while it runs, the link does not read.
+the message; do no I/O): while it runs, the link (and, on the shared reader, every
+other link) does not read.
 
 Parsers: a protocol's parser is created once per link. If it has a ``discard_partial()``
 method, the link calls it when the port is reopened (half a frame from before the fault
@@ -42,13 +47,12 @@ import numpy as np
 import serial
 from numpy.typing import ArrayLike
 
+from server.links.port_reader import READ_CHUNK, PortReader, PortSilent, shared_port_reader
 from server.links.protocols import get_protocol
 from server.links.sample import Ack, Identity, Message, ParserCounters, Sample, Status
 
 log = logging.getLogger(__name__)
 
-#: Largest read from a port in one call, bytes.
-READ_CHUNK = 4096
 #: Length of the window over which the sample rate is measured, seconds.
 RATE_WINDOW_S = 0.5
 
@@ -137,8 +141,7 @@ class CommandRejected(LinkError):
         self.ack = ack
 
 
-class _Silent(Exception):
-    """The port stayed silent longer than the silence timeout."""
+_Silent = PortSilent
 
 
 @dataclass(slots=True)
@@ -169,6 +172,8 @@ class NodeLink:
     thread (keep it fast); ``on_connection(name, connected)`` each change of state.
     ``reconnect_backoff_s``: (first, longest) wait between attempts to reopen, seconds.
     ``identify_on_connect``: ask the node for its identity each time the port opens.
+    ``port_reader``: the reader of ports with a file descriptor (default: the process's
+    shared one); ``read_in_thread``: read such ports on this link's thread instead.
     """
 
     def __init__(
@@ -185,6 +190,8 @@ class NodeLink:
         reconnect_backoff_s: tuple[float, float] = (0.1, 1.0),
         identify_on_connect: bool = True,
         poll_interval_s: float = 0.05,
+        port_reader: PortReader | None = None,
+        read_in_thread: bool = False,
     ) -> None:
         if silence_timeout_s <= 0:
             raise ValueError(f"silence_timeout_s must be > 0, got {silence_timeout_s}")
@@ -202,6 +209,8 @@ class NodeLink:
         self.reconnect_backoff_s = (float(first), float(longest))
         self.identify_on_connect = identify_on_connect
         self.poll_interval_s = float(poll_interval_s)
+        self._port_reader = None if read_in_thread else port_reader
+        self._read_in_thread = read_in_thread
         self._on_message = on_message
         self._on_connection = on_connection
 
@@ -464,6 +473,9 @@ class NodeLink:
             fd = int(port.fileno())
         except Exception:
             fd = None
+        if fd is not None and not self._read_in_thread:
+            self._read_on_port_reader(port)
+            return
         if fd is None:
             port.timeout = self.poll_interval_s
         poll = self.poll_interval_s
@@ -486,6 +498,25 @@ class NodeLink:
                     self._handle(message, now)
             elif self.expect_data and now - last_rx > self.silence_timeout_s:
                 raise _Silent()
+
+    def _read_on_port_reader(self, port: Any) -> None:
+        """Have the shared reader read ``port``; sleep until it fails or the link stops."""
+        reader = self._port_reader or shared_port_reader()
+        registration = reader.register(
+            port, receive=self._receive, expects_data=lambda: self.expect_data,
+            silence_timeout_s=self.silence_timeout_s)
+        try:
+            while not self._stop.is_set():
+                if registration.wait(0.1):
+                    if registration.error is not None:
+                        raise registration.error
+                    return
+        finally:
+            reader.unregister(registration)
+
+    def _receive(self, data: bytes, now: float) -> None:
+        for message in self._parser.feed(data, now):
+            self._handle(message, now)
 
     def _handle(self, message: Message, now: float) -> None:
         self._last_seen = now
