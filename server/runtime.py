@@ -735,15 +735,14 @@ class Runtime:
         frame (the earth frame turned by the calibrated heading; NWU before a T-pose)."""
         calibration = self._calibration
         q_earth_person = None if calibration is None else calibration.q_earth_person
-        out: dict[str, np.ndarray] = {}
-        for node in self._nodes.values():
-            q = node.q_earth_sensor
-            if q is None:
-                continue
-            # q_person_sensor = conj(q_earth_person) * q_earth_sensor
-            out[node.spec.name] = q if q_earth_person is None else multiply(
-                conjugate(q_earth_person), q)
-        return out
+        newest = [(node.spec.name, node.q_earth_sensor) for node in self._nodes.values()
+                  if node.q_earth_sensor is not None]
+        if q_earth_person is None or not newest:
+            return dict(newest)
+        # q_person_sensor = conj(q_earth_person) * q_earth_sensor, every node in one product
+        q_person_sensor = multiply(conjugate(q_earth_person),
+                                   np.stack([q for _, q in newest]))
+        return {name: q for (name, _), q in zip(newest, q_person_sensor, strict=True)}
 
     # ------------------------------------------------------------------ recordings
 
@@ -1130,11 +1129,16 @@ def _sample_rate(taken_at: list[float]) -> float:
     (node clock mapped to the host's: read bursts do not move it)."""
     if not taken_at:
         return 0.0
-    end = taken_at[-1]
-    recent = [t for t in taken_at if end - t <= RATE_WINDOW_S]
-    if len(recent) < 2 or recent[-1] <= recent[0]:
+    end = first = taken_at[-1]
+    count = 0
+    for t in reversed(taken_at):  # newest first: stop at the window's start
+        if end - t > RATE_WINDOW_S:
+            break
+        first = t
+        count += 1
+    if count < 2 or end <= first:
         return 0.0
-    return (len(recent) - 1) / (recent[-1] - recent[0])
+    return (count - 1) / (end - first)
 
 
 def calibration_pending(calibration: Any) -> bool:
