@@ -59,11 +59,13 @@ def five_on_ptys(tmp_path: Path) -> Iterator[tuple[Simulation, PtyNodes, dict[st
         nodes.stop()
 
 
-def test_five_nodes_at_100_hz_with_zero_loss(five_on_ptys) -> None:
+@pytest.mark.parametrize("read_in_thread", [False, True], ids=["shared-reader", "own-thread"])
+def test_five_nodes_at_100_hz_with_zero_loss(five_on_ptys, read_in_thread: bool) -> None:
     sim, nodes, paths = five_on_ptys
     assert len(paths) == 5 and all(p.is_symlink() for p in paths.values())
     counts = Counts()
-    links = [NodeLink(name=n, url=str(p), on_message=counts).start() for n, p in paths.items()]
+    links = [NodeLink(name=n, url=str(p), on_message=counts, read_in_thread=read_in_thread).start()
+             for n, p in paths.items()]
     try:
         assert wait_for(lambda: all(counts.get(n) >= 400 for n in paths))  # about 4 s
         healths = [link.health() for link in links]
@@ -82,10 +84,13 @@ def test_five_nodes_at_100_hz_with_zero_loss(five_on_ptys) -> None:
     assert nodes.errors == []
 
 
-def test_node_leaving_is_reported_and_reconnects_within_2_s(five_on_ptys) -> None:
+@pytest.mark.parametrize("read_in_thread", [False, True], ids=["shared-reader", "own-thread"])
+def test_node_leaving_is_reported_and_reconnects_within_2_s(five_on_ptys,
+                                                           read_in_thread: bool) -> None:
     sim, nodes, paths = five_on_ptys
     counts = Counts()
-    links = {n: NodeLink(name=n, url=str(p), on_message=counts).start()
+    links = {n: NodeLink(name=n, url=str(p), on_message=counts,
+                         read_in_thread=read_in_thread).start()
              for n, p in paths.items()}
     name = "right_forearm"
     try:

@@ -1,0 +1,137 @@
+"""The shared port reader: many pseudo-terminals read by one thread, faults reported per port."""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections.abc import Callable, Iterator
+
+import pytest
+import serial
+
+from server.links.port_reader import PortReader, PortSilent
+
+pytestmark = pytest.mark.skipif(not hasattr(os, "openpty"), reason="needs pseudo-terminals")
+
+
+def wait_for(condition: Callable[[], bool], timeout_s: float = 10.0) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if condition():
+            return True
+        time.sleep(0.01)
+    return condition()
+
+
+class Pty:
+    """A pseudo-terminal: ``master`` fd written by the test, ``port`` the pyserial side."""
+
+    def __init__(self) -> None:
+        self.master, slave = os.openpty()
+        self.port = serial.serial_for_url(os.ttyname(slave), baudrate=115200, timeout=0)
+        os.close(slave)
+        self.received = bytearray()
+        self.threads: set[int] = set()
+
+    def receive(self, data: bytes, now: float) -> None:
+        assert now <= time.monotonic()
+        self.threads.add(threading.get_ident())
+        self.received += data
+
+    def close(self) -> None:
+        self.port.close()
+        if self.master >= 0:
+            os.close(self.master)
+            self.master = -1
+
+
+@pytest.fixture()
+def ptys() -> Iterator[list[Pty]]:
+    made = [Pty() for _ in range(8)]
+    yield made
+    for pty in made:
+        pty.close()
+
+
+def test_every_port_is_read_on_one_thread(ptys: list[Pty]) -> None:
+    reader = PortReader()
+    regs = [reader.register(p.port, receive=p.receive, expects_data=lambda: True,
+                            silence_timeout_s=5.0) for p in ptys]
+    for round_ in range(20):
+        for i, pty in enumerate(ptys):
+            os.write(pty.master, bytes([i, round_]) * 10)
+    assert wait_for(lambda: all(len(p.received) == 400 for p in ptys))
+    for i, pty in enumerate(ptys):
+        assert bytes(pty.received) == b"".join(bytes([i, r]) * 10 for r in range(20))
+    threads = set().union(*(p.threads for p in ptys))
+    assert len(threads) == 1 and threading.get_ident() not in threads
+    assert not any(r.failed for r in regs)
+    for reg in regs:
+        reader.unregister(reg)
+
+
+def test_an_unregistered_port_is_no_longer_read(ptys: list[Pty]) -> None:
+    reader = PortReader()
+    first, second = ptys[0], ptys[1]
+    reg_first = reader.register(first.port, receive=first.receive, expects_data=lambda: True,
+                                silence_timeout_s=5.0)
+    reader.register(second.port, receive=second.receive, expects_data=lambda: True,
+                    silence_timeout_s=5.0)
+    os.write(first.master, b"abc")
+    assert wait_for(lambda: first.received == b"abc")
+    reader.unregister(reg_first)
+    os.write(first.master, b"def")
+    os.write(second.master, b"xyz")
+    assert wait_for(lambda: second.received == b"xyz")
+    time.sleep(0.1)
+    assert first.received == b"abc"
+    assert first.port.read(10) == b"def"  # still in the port, for whoever reads it next
+
+
+def test_a_vanished_device_fails_only_its_registration(ptys: list[Pty]) -> None:
+    reader = PortReader()
+    gone, other = ptys[0], ptys[1]
+    reg_gone = reader.register(gone.port, receive=gone.receive, expects_data=lambda: True,
+                               silence_timeout_s=5.0)
+    reg_other = reader.register(other.port, receive=other.receive, expects_data=lambda: True,
+                                silence_timeout_s=5.0)
+    os.close(gone.master)  # the node's side hangs up: EIO / end of file on ours
+    gone.master = -1
+    assert reg_gone.wait(5.0)
+    assert isinstance(reg_gone.error, (OSError, serial.SerialException))
+    os.write(other.master, b"still here")
+    assert wait_for(lambda: other.received == b"still here")
+    assert not reg_other.failed
+
+
+def test_silence_fails_a_port_only_while_data_is_expected(ptys: list[Pty]) -> None:
+    reader = PortReader()
+    streaming, idle = ptys[0], ptys[1]
+    reg_streaming = reader.register(streaming.port, receive=streaming.receive,
+                                    expects_data=lambda: True, silence_timeout_s=0.3)
+    reg_idle = reader.register(idle.port, receive=idle.receive, expects_data=lambda: False,
+                               silence_timeout_s=0.3)
+    started = time.monotonic()
+    assert reg_streaming.wait(5.0)
+    assert isinstance(reg_streaming.error, PortSilent)
+    assert time.monotonic() - started >= 0.25
+    time.sleep(0.5)
+    assert not reg_idle.failed
+
+
+def test_a_failing_callback_fails_its_port_and_the_others_carry_on(ptys: list[Pty]) -> None:
+    reader = PortReader()
+    bad, good = ptys[0], ptys[1]
+
+    def explode(data: bytes, now: float) -> None:
+        raise ValueError("parser bug")
+
+    reg_bad = reader.register(bad.port, receive=explode, expects_data=lambda: True,
+                              silence_timeout_s=5.0)
+    reader.register(good.port, receive=good.receive, expects_data=lambda: True,
+                    silence_timeout_s=5.0)
+    os.write(bad.master, b"boom")
+    assert reg_bad.wait(5.0) and isinstance(reg_bad.error, ValueError)
+    os.write(good.master, b"fine")
+    assert wait_for(lambda: good.received == b"fine")
