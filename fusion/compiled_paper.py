@@ -27,7 +27,24 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike
 
-from fusion.numba_support import as_kernel_array, as_vector3, njit, njit_inline
+from fusion.numba_support import (
+    ERROR_ACC,
+    ERROR_BOTH,
+    ERROR_DT,
+    ERROR_GYR,
+    ERROR_MAG,
+    ERROR_T,
+    INTERVAL_BOTH,
+    INTERVAL_DT,
+    INTERVAL_TIME,
+    OK,
+    as_kernel_array,
+    as_vector3,
+    input_error,
+    interval_argument,
+    njit,
+    njit_inline,
+)
 from fusion.paper_filter import PaperFilterSettings, PaperFilterState
 
 # State array layout (float64, STATE_SIZE): x_{t|t} [w, x, y, z], P = p I, last time
@@ -51,20 +68,7 @@ SETTING_ITERATIONS = 5
 SETTING_STEP_TOLERANCE = 6
 SETTINGS_SIZE = 7
 
-# How the sample interval is given (argument ``interval_mode`` of paper_step).
-INTERVAL_NOMINAL = 0  # neither t nor dt: 1 / rate_hz
-INTERVAL_TIME = 1  # t, seconds
-INTERVAL_DT = 2  # dt, seconds
-INTERVAL_BOTH = 3  # both given: an error (after the finiteness checks, as the reference)
-
-# Return codes of paper_step.
-OK = 0
-ERROR_GYR = 1
-ERROR_ACC = 2
-ERROR_MAG = 3
-ERROR_T = 4
-ERROR_DT = 5
-ERROR_BOTH = 6
+# Interval modes and return codes: fusion.numba_support (INTERVAL_*, OK, ERROR_*).
 
 
 def settings_array(s: PaperFilterSettings) -> np.ndarray:
@@ -380,34 +384,12 @@ class CompiledPaperFilter:
         else:
             m = as_vector3(mag, "mag")
             has_mag = True
-        if t is None:
-            if dt is None:
-                mode, value = INTERVAL_NOMINAL, 0.0
-            else:
-                mode, value = INTERVAL_DT, float(dt)
-        else:
-            mode, value = (INTERVAL_TIME if dt is None else INTERVAL_BOTH), float(t)
+        mode, value = interval_argument(t, dt)
         code = paper_step(self._state, self._settings, g, a, m, has_mag, mode, value)
         if code:
-            raise _input_error(code, g, a, m, t, dt)
+            raise input_error(code, g, a, m, t, dt)
         return self._state[STATE_Q : STATE_Q + 4].copy()
 
-
-def _input_error(
-    code: int, g: np.ndarray, a: np.ndarray, m: np.ndarray, t: object, dt: object
-) -> ValueError:
-    """The reference's message for a paper_step error code."""
-    if code == ERROR_GYR:
-        return ValueError(f"gyr is not finite: {g}")
-    if code == ERROR_ACC:
-        return ValueError(f"acc is not finite: {a}")
-    if code == ERROR_MAG:
-        return ValueError(f"mag is not finite: {m}")
-    if code == ERROR_BOTH:
-        return ValueError("pass either t or dt, not both")
-    if code == ERROR_T:
-        return ValueError(f"t is not finite: {t!r}")
-    return ValueError(f"dt is not finite: {dt!r}")
 
 
 def fuse_paper_compiled(

@@ -28,7 +28,24 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from fusion import lowpass as lowpass_reference
-from fusion.numba_support import as_kernel_array, as_vector3, njit, njit_inline
+from fusion.numba_support import (
+    ERROR_ACC,
+    ERROR_BOTH,
+    ERROR_DT,
+    ERROR_GYR,
+    ERROR_MAG,
+    ERROR_T,
+    INTERVAL_BOTH,
+    INTERVAL_DT,
+    INTERVAL_TIME,
+    OK,
+    as_kernel_array,
+    as_vector3,
+    input_error,
+    interval_argument,
+    njit,
+    njit_inline,
+)
 from fusion.robust_filter import (
     COEFFICIENT_DT_TOLERANCE,
     DEG,
@@ -135,18 +152,7 @@ C_FC_MAG = 32
 C_COEF_DT_TOLERANCE = 33
 SETTINGS_SIZE = 34
 
-# How the sample interval is given, and return codes (as fusion.compiled_paper).
-INTERVAL_NOMINAL = 0
-INTERVAL_TIME = 1
-INTERVAL_DT = 2
-INTERVAL_BOTH = 3
-OK = 0
-ERROR_GYR = 1
-ERROR_ACC = 2
-ERROR_MAG = 3
-ERROR_T = 4
-ERROR_DT = 5
-ERROR_BOTH = 6
+# Interval modes and return codes: fusion.numba_support (INTERVAL_*, OK, ERROR_*).
 
 SQRT2 = math.sqrt(2.0)
 
@@ -863,34 +869,12 @@ class CompiledRobustFilter:
         else:
             m = as_vector3(mag, "mag")
             has_mag = True
-        if t is None:
-            if dt is None:
-                mode, value = INTERVAL_NOMINAL, 0.0
-            else:
-                mode, value = INTERVAL_DT, float(dt)
-        else:
-            mode, value = (INTERVAL_TIME if dt is None else INTERVAL_BOTH), float(t)
+        mode, value = interval_argument(t, dt)
         code = robust_step(self._state, self._settings, g, a, m, has_mag, mode, value)
         if code:
-            raise _input_error(code, g, a, m, t, dt)
+            raise input_error(code, g, a, m, t, dt)
         return self._state[S_Q_ES : S_Q_ES + 4].copy()
 
-
-def _input_error(
-    code: int, g: np.ndarray, a: np.ndarray, m: np.ndarray, t: object, dt: object
-) -> ValueError:
-    """The reference's message for a robust_step error code."""
-    if code == ERROR_GYR:
-        return ValueError(f"gyr is not finite: {g.tolist()}")
-    if code == ERROR_ACC:
-        return ValueError(f"acc is not finite: {a.tolist()}")
-    if code == ERROR_MAG:
-        return ValueError(f"mag is not finite: {m.tolist()}")
-    if code == ERROR_BOTH:
-        return ValueError("pass either t or dt, not both")
-    if code == ERROR_T:
-        return ValueError(f"t is not finite: {t!r}")
-    return ValueError(f"dt is not finite: {dt!r}")
 
 
 def fuse_robust_compiled(

@@ -89,3 +89,50 @@ def as_vector3(v: ArrayLike, name: str) -> np.ndarray:
 def as_kernel_array(a: ArrayLike) -> np.ndarray:
     """``a`` as a float64 C-contiguous writeable array (a copy only when needed)."""
     return np.require(a, dtype=_FLOAT64, requirements=("C_CONTIGUOUS", "WRITEABLE"))
+
+
+# ------------------------------------------------------------------ kernel calling convention
+# Both compiled filters (fusion.compiled_paper, fusion.compiled_robust) take the sample
+# interval as (interval_mode, time_value) and return one of these codes. numba freezes
+# these values into the kernels it caches, keyed on the kernels' own files: they are an
+# interface, not a setting.
+
+# How the sample interval is given (argument ``interval_mode`` of a step kernel).
+INTERVAL_NOMINAL = 0  # neither t nor dt: 1 / rate_hz
+INTERVAL_TIME = 1  # t, seconds
+INTERVAL_DT = 2  # dt, seconds
+INTERVAL_BOTH = 3  # both given: an error (after the finiteness checks, as the references)
+
+# Return codes of a step kernel.
+OK = 0
+ERROR_GYR = 1
+ERROR_ACC = 2
+ERROR_MAG = 3
+ERROR_T = 4
+ERROR_DT = 5
+ERROR_BOTH = 6
+
+
+def interval_argument(t: float | None, dt: float | None) -> tuple[int, float]:
+    """``(interval_mode, time_value)`` for a step kernel from ``update``'s ``t`` / ``dt``."""
+    if t is None:
+        if dt is None:
+            return INTERVAL_NOMINAL, 0.0
+        return INTERVAL_DT, float(dt)
+    return (INTERVAL_TIME if dt is None else INTERVAL_BOTH), float(t)
+
+
+def input_error(code: int, gyr: np.ndarray, acc: np.ndarray, mag: np.ndarray,
+                t: object, dt: object) -> ValueError:
+    """The reference filters' message for a step kernel's error ``code``."""
+    if code == ERROR_GYR:
+        return ValueError(f"gyr is not finite: {gyr.tolist()}")
+    if code == ERROR_ACC:
+        return ValueError(f"acc is not finite: {acc.tolist()}")
+    if code == ERROR_MAG:
+        return ValueError(f"mag is not finite: {mag.tolist()}")
+    if code == ERROR_BOTH:
+        return ValueError("pass either t or dt, not both")
+    if code == ERROR_T:
+        return ValueError(f"t is not finite: {t!r}")
+    return ValueError(f"dt is not finite: {dt!r}")

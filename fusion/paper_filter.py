@@ -211,7 +211,7 @@ def _check_vector(v: ArrayLike, name: str) -> Vec:
         raise ValueError(f"{name} must have shape (3,), got {arr.shape}")
     a, b, c = arr.tolist()
     if not (math.isfinite(a) and math.isfinite(b) and math.isfinite(c)):
-        raise ValueError(f"{name} is not finite: {arr}")
+        raise ValueError(f"{name} is not finite: {[a, b, c]}")
     return (a, b, c)
 
 

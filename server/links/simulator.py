@@ -45,6 +45,7 @@ import serial
 
 from fusion.quaternion import multiply
 from server.links import native_protocol as npr
+from server.links.clocked_port import ClockedPort
 from server.links.hand_turn import HandTurn, HandTurnSettings
 from server.links.motion_table import MotionTable
 from server.links.native_protocol import AckResult, MessageType, OutputMode
@@ -613,75 +614,50 @@ class Simulation:
 _simulations: dict[str, Simulation] = {}
 
 
-class SimulatedPort:
-    """A pyserial-like port onto one in-process simulated node (``sim://ID/NAME``).
+class _SimulatedDevice:
+    """Node ``name`` of ``simulation`` as a :class:`~server.links.clocked_port.ClockedDevice`
+    (gone once the node leaves, even if it came back since the port opened)."""
 
-    Supports what :class:`~server.links.transport.NodeLink` uses: ``read``,
-    ``in_waiting``, ``write``, ``timeout``, ``cancel_read``, ``close``. Reads and writes
-    raise :class:`serial.SerialException` once the node has left.
-    """
-
-    def __init__(self, simulation: Simulation, name: str, *, timeout: float | None) -> None:
+    def __init__(self, simulation: Simulation, name: str) -> None:
         self.simulation = simulation
         self.name = name
         self.node = simulation.nodes[name]
-        self.timeout = timeout
-        self.is_open = True
+        self.lock = simulation._lock
+        self.outbox = self.node.outbox
         self._generation = self.node.generation
-        self._cancel = threading.Event()
-        with simulation._lock:  # like pyserial's flush on open: nothing stale
-            simulation.advance_to(simulation.now())
-            self.node.discard_outbox()
 
-    def _check(self) -> None:
-        if not self.is_open:
-            raise serial.PortNotOpenError()
+    def now(self) -> float:
+        return self.simulation.now()
+
+    def advance_to(self, t: float) -> None:
+        self.simulation.advance_to(t)
+
+    def next_event_time(self) -> float:
+        return self.simulation.next_event_time()
+
+    def check_present(self) -> None:
         if not self.node.present or self.node.generation != self._generation:
             raise serial.SerialException(f"simulated node {self.name} left")
 
-    @property
-    def in_waiting(self) -> int:
-        self._check()
-        self.simulation.advance_to(self.simulation.now())
-        return len(self.node.outbox)
+    def receive(self, data: bytes) -> None:
+        self.simulation.receive(self.name, data)
 
-    def read(self, size: int = 1) -> bytes:
-        sim, node = self.simulation, self.node
-        deadline = None if self.timeout is None else time.monotonic() + self.timeout
-        self._cancel.clear()
-        while True:
-            self._check()
-            with sim._lock:  # answers already queued go out before new samples are made
-                if node.outbox:
-                    data = bytes(node.outbox[:size])
-                    del node.outbox[:size]
-                    return data
-            now = sim.now()
-            sim.advance_to(now)
-            with sim._lock:
-                if node.outbox:
-                    data = bytes(node.outbox[:size])
-                    del node.outbox[:size]
-                    return data
-                wake = sim.next_event_time() - now
-            if deadline is not None:
-                wake = min(wake, deadline - time.monotonic())
-                if wake <= 0:
-                    return b""
-            if self._cancel.wait(max(0.0005, min(wake, 0.05))):
-                return b""
 
-    def write(self, data: bytes) -> int:
-        self._check()
-        self.simulation.receive(self.name, bytes(data))
-        return len(data)
+class SimulatedPort(ClockedPort):
+    """A pyserial-like port onto one in-process simulated node (``sim://ID/NAME``).
 
-    def cancel_read(self) -> None:
-        self._cancel.set()
+    Supports what :class:`~server.links.transport.NodeLink` uses (see
+    :class:`~server.links.clocked_port.ClockedPort`). Reads and writes raise
+    :class:`serial.SerialException` once the node has left.
+    """
 
-    def close(self) -> None:
-        self.is_open = False
-        self._cancel.set()
+    def __init__(self, simulation: Simulation, name: str, *, timeout: float | None) -> None:
+        super().__init__(_SimulatedDevice(simulation, name), timeout=timeout)
+        self.simulation = simulation
+        self.name = name
+        with simulation._lock:  # like pyserial's flush on open: nothing stale
+            simulation.advance_to(simulation.now())
+            simulation.nodes[name].discard_outbox()
 
 
 def open_simulated_port(url: str, *, baudrate: int = 115200,

@@ -43,6 +43,7 @@ from fusion.quaternion import (
     to_rotation_vector,
 )
 from server.links import native_protocol as npr
+from server.links.clocked_port import ClockedPort
 from server.links.hand_turn import spiral_q_earth_sensor
 from server.links.native_protocol import OutputMode
 from server.links.sensor_models import GRAVITY_M_S2, earth_field_nwu
@@ -171,6 +172,19 @@ class TumblingNode:
         return gyr, acc, mag
 
     # ------------------------------------------------------------------ bytes
+    # (what :class:`~server.links.clocked_port.ClockedPort` reads: a ClockedDevice)
+
+    @property
+    def lock(self) -> threading.RLock:
+        return self._lock
+
+    @property
+    def outbox(self) -> bytearray:
+        return self.node.outbox
+
+    def check_present(self) -> None:
+        if self.id not in _nodes:
+            raise serial.SerialException(f"hand-held node {self.name} stopped")
 
     def next_event_time(self) -> float:
         node = self.node
@@ -221,59 +235,13 @@ class TumblingNode:
             self.node.receive(data, t)
 
 
-class TumblingPort:
-    """A pyserial-like port onto a :class:`TumblingNode` (what NodeLink uses)."""
+class TumblingPort(ClockedPort):
+    """A pyserial-like port onto a :class:`TumblingNode` (what NodeLink uses; see
+    :class:`~server.links.clocked_port.ClockedPort`)."""
 
     def __init__(self, tumbling: TumblingNode, *, timeout: float | None) -> None:
+        super().__init__(tumbling, timeout=timeout)
         self.tumbling = tumbling
-        self.timeout = timeout
-        self.is_open = True
-        self._cancel = threading.Event()
-
-    def _check(self) -> None:
-        if not self.is_open:
-            raise serial.PortNotOpenError()
-        if self.tumbling.id not in _nodes:
-            raise serial.SerialException(f"hand-held node {self.tumbling.name} stopped")
-
-    @property
-    def in_waiting(self) -> int:
-        self._check()
-        self.tumbling.advance_to(self.tumbling.now())
-        return len(self.tumbling.node.outbox)
-
-    def read(self, size: int = 1) -> bytes:
-        tumbling, outbox = self.tumbling, self.tumbling.node.outbox
-        deadline = None if self.timeout is None else time.monotonic() + self.timeout
-        self._cancel.clear()
-        while True:
-            self._check()
-            now = tumbling.now()
-            tumbling.advance_to(now)
-            with tumbling._lock:
-                if outbox:
-                    data = bytes(outbox[:size])
-                    del outbox[:size]
-                    return data
-                wake = tumbling.next_event_time() - now
-            if deadline is not None:
-                wake = min(wake, deadline - time.monotonic())
-                if wake <= 0:
-                    return b""
-            if self._cancel.wait(max(0.0005, min(wake, 0.05))):
-                return b""
-
-    def write(self, data: bytes) -> int:
-        self._check()
-        self.tumbling.receive(bytes(data))
-        return len(data)
-
-    def cancel_read(self) -> None:
-        self._cancel.set()
-
-    def close(self) -> None:
-        self.is_open = False
-        self._cancel.set()
 
 
 _nodes: dict[str, TumblingNode] = {}
