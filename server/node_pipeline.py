@@ -18,6 +18,7 @@ readers only enqueue, so nothing here can stall a serial port.
 from __future__ import annotations
 
 import threading
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
@@ -54,10 +55,12 @@ class NodeClock:
     """Maps a node's clock onto the host clock, so each sample gets the host time it was
     *taken* at, not the time its bytes happened to be read (reads come in bursts).
 
-    ``offset = min(node_time - host_time)`` over the samples (read latency is never
-    negative), let up by ``leak`` seconds per second so that a node clock running fast
-    against the host's is followed too; ``host_time_of(sample) = node_time - offset``,
-    never later than the read time. Without a node clock, the read time is used.
+    ``node_time - host_time`` is the clocks' offset minus the read latency, and the
+    latency is never negative, so ``offset = max(node_time - host_time)`` over the samples
+    (the sample read soonest after it was taken), let down by ``leak`` seconds per second
+    so that a node clock running slow against the host's is followed too (a fast one
+    raises the maximum by itself); ``host_time_of(sample) = node_time - offset``, never
+    later than the read time. Without a node clock, the read time is used.
     """
 
     def __init__(self, *, leak: float = 1e-3) -> None:
@@ -74,9 +77,51 @@ class NodeClock:
         if self._offset is None or last is None or not 0.0 <= node_s - last <= MAX_STEP_S:
             self._offset = offset_now  # first sample, or the node clock jumped (restart)
         else:
-            self._offset = min(self._offset + self.leak * (node_s - last), offset_now)
+            self._offset = max(self._offset - self.leak * (node_s - last), offset_now)
         self._last_node_s = node_s
         return min(node_s - self._offset, sample.host_time)
+
+
+class ArrivalInterval:
+    """The sample interval of a node without a clock, from the times its samples were read.
+
+    Reads come in bursts (the samples of one read share its host time), so the time
+    between two samples' reads is no sample interval: three samples every 30 ms give 30,
+    0 and 0 ms. Over the reads of the last ``window`` samples, the samples of the reads
+    after the oldest one, up to the one before the newest (which may not be complete),
+    arrived in the time between those two reads:
+    ``interval = (read[-2] - read[0]) / (samples of read[1] .. read[-2])``, exact for
+    regular bursts and a mean for irregular ones. None (the filter then uses its
+    nominal 1/rate) until ``min_samples`` arrived; a gap longer than MAX_STEP_S or a
+    clock step back starts over.
+    """
+
+    def __init__(self, *, window: int = 200, min_samples: int = 20) -> None:
+        if not 2 <= min_samples <= window:
+            raise ValueError(f"need 2 <= min_samples <= window, got {min_samples}, {window}")
+        self.window = window
+        self.min_samples = min_samples
+        self._reads: deque[list[float]] = deque()  # [host time, samples in that read]
+        self._total = 0
+
+    def update(self, host_time: float) -> float | None:
+        """Account for one sample read at ``host_time`` (s); its interval estimate (s)."""
+        reads = self._reads
+        if reads and not 0.0 <= host_time - reads[-1][0] <= MAX_STEP_S:
+            reads.clear()
+            self._total = 0
+        if reads and host_time == reads[-1][0]:
+            reads[-1][1] += 1
+        else:
+            reads.append([host_time, 1])
+        self._total += 1
+        while self._total - reads[0][1] > self.window:
+            self._total -= int(reads.popleft()[1])
+        if self._total < self.min_samples or len(reads) < 3:
+            return None
+        # the newest read may still be growing: count up to the one before it
+        between = self._total - reads[0][1] - reads[-1][1]
+        return (reads[-2][0] - reads[0][0]) / between
 
 
 @dataclass(frozen=True, slots=True)
@@ -120,6 +165,7 @@ class NodePipeline:
         self.last_host_time: float | None = None
         self.samples = 0
         self.clock = NodeClock()
+        self.arrival = ArrivalInterval()
         self.mag_calibrated_on_board = False
         self.last_source: str | None = None
 
@@ -223,13 +269,17 @@ class NodePipeline:
         if f is None:
             with self._lock:
                 f = self._filter = self._make_filter()
-        # dt from the node clock (host clock when the node sends none); a step back or a
-        # long gap (node restarted, came back) falls back to the filter's nominal 1/rate.
-        t = sample.node_time_us * 1e-6 if sample.node_time_us is not None else sample.host_time
-        dt = None if self._t_last is None else t - self._t_last
-        if dt is not None and not 0.0 < dt <= MAX_STEP_S:
-            dt = None
-        self._t_last = t
+        if sample.node_time_us is not None:
+            # dt from the node clock; a step back or a long gap (node restarted, came
+            # back) falls back to the filter's nominal 1/rate
+            t = sample.node_time_us * 1e-6
+            dt = None if self._t_last is None else t - self._t_last
+            if dt is not None and not 0.0 < dt <= MAX_STEP_S:
+                dt = None
+            self._t_last = t
+        else:
+            # no node clock: the mean interval of the samples' arrivals (read bursts)
+            dt = self.arrival.update(sample.host_time)
         return np.asarray(f.update(sample.gyr, sample.acc, mag, dt=dt), dtype=np.float64)
 
     def _sign_continuous(self, q: np.ndarray) -> np.ndarray:
