@@ -146,7 +146,8 @@ def test_mocap_simulate_prints_paths_streams_and_stops_cleanly(tmp_path: Path) -
     proc = subprocess.Popen(
         [sys.executable, "-m", "server.cli", "simulate", "--nodes", "2", "--rate", "50",
          "--link-dir", str(link_dir), "--quiet"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env={**os.environ, "PYTHONFAULTHANDLER": "1"})
     try:
         lines = [proc.stdout.readline().split() for _ in range(2)]
         assert [name for name, _ in lines] == ["right_upper_arm", "right_forearm"]
@@ -162,7 +163,14 @@ def test_mocap_simulate_prints_paths_streams_and_stops_cleanly(tmp_path: Path) -
             for link in links:
                 link.stop()
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=DEADLINE_S) == 0
+        try:
+            code = proc.wait(timeout=DEADLINE_S)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGABRT)  # faulthandler prints every thread's stack
+            _, err = proc.communicate(timeout=10)
+            pytest.fail(f"mocap simulate did not stop within {DEADLINE_S} s of SIGINT; "
+                        f"its threads:\n{err}")
+        assert code == 0
         assert not any(p.exists() or p.is_symlink() for p in paths.values())
     finally:
         if proc.poll() is None:
