@@ -12,6 +12,7 @@ from fusion.quaternion import from_axis_angle
 from server.links.sample import Ack, Sample
 from server.links.transport import NodeLink
 from server.links.witmotion_emulator import WitMotionEmulator
+from tests.polling import wait_for
 
 
 class Collector:
@@ -28,13 +29,6 @@ class Collector:
                 self.acks.append(message)
 
 
-def wait_for(predicate, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return predicate()
 
 
 @pytest.mark.slow

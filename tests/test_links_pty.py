@@ -9,7 +9,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -18,18 +18,12 @@ import pytest
 from server.links.sample import Message, Sample
 from server.links.simulator import PtyNodes, Simulation, SimulationSettings
 from server.links.transport import NodeLink
+from tests.polling import wait_for
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "openpty"), reason="needs pseudo-terminals")
 DEADLINE_S = 20.0  # generous bound on waits; assertions are on counts, not speed
 
 
-def wait_for(condition: Callable[[], bool], timeout_s: float = DEADLINE_S) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if condition():
-            return True
-        time.sleep(0.01)
-    return condition()
 
 
 class Counts:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import socket
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -23,17 +23,11 @@ from server.links.transport import (
     PortInfo,
     list_serial_ports,
 )
+from tests.polling import wait_for
 
 DEADLINE_S = 15.0  # generous upper bound for waits; never an assertion on speed
 
 
-def wait_for(condition: Callable[[], bool], timeout_s: float = DEADLINE_S) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if condition():
-            return True
-        time.sleep(0.01)
-    return condition()
 
 
 class Collector:
