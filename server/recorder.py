@@ -185,15 +185,28 @@ def _fmt_vec(v: np.ndarray | None, n: int) -> str:
     return _template(n) % tuple(v.tolist())
 
 
-def _fmt_named(values: Mapping[str, float], names: Sequence[str]) -> str:
-    """One field per name (7 significant digits), empty where a value is missing."""
-    if not names:
-        return ""
-    try:
-        return _template(len(names)) % tuple([values[name] for name in names])
-    except KeyError:
-        return ",".join("" if (v := values.get(name)) is None else format(float(v), ".7g")
-                        for name in names)
+_UNSET = object()
+
+
+class _NamedColumns:
+    """The fields of named values (7 significant digits, empty where a value is missing),
+    formatted again only where the value object changed since the last row: after one
+    node's sample only the joints of its segment change (the tracker keeps the other
+    values' objects), and in simulation the rows of one instant share their truth."""
+
+    def __init__(self, names: Sequence[str]) -> None:
+        self.names = tuple(names)
+        self._last: list[object] = [_UNSET] * len(self.names)
+        self._text: list[str] = [""] * len(self.names)
+
+    def format(self, values: Mapping[str, float]) -> str:
+        get, last, text = values.get, self._last, self._text
+        for i, name in enumerate(self.names):
+            value = get(name)
+            if value is not last[i]:  # the last value is held: its id cannot be reused
+                last[i] = value
+                text[i] = "" if value is None else format(value, ".7g")
+        return ",".join(text)
 
 
 class _SignContinuity:
@@ -256,6 +269,8 @@ class Recorder:
         self.joint_names = list(joint_names)
         self.truth_names = list(truth_names)
         self.columns = recording_columns(self.joint_names, self.truth_names)
+        self._joint_columns = _NamedColumns(self.joint_names)
+        self._truth_columns = _NamedColumns(self.truth_names)
         self._batch_rows = batch_rows
         self._flush_interval_s = float(flush_interval_s)
         self._fill_rows = fill_rows
@@ -399,12 +414,12 @@ class Recorder:
             ",,," if p is None else _QUATERNION % sign("p" + row.node, p.tolist()),
         ]
         if self.joint_names:
-            fields.append(_fmt_named(row.joints, self.joint_names))
+            fields.append(self._joint_columns.format(row.joints))
         if self.truth_names:
             truth = row.truth
             if truth:
                 truth = self._continuous_truth(row.node, dict(truth))
-            fields.append(_fmt_named(truth, self.truth_names))
+            fields.append(self._truth_columns.format(truth))
         self._rows += 1
         self._rows_per_node[row.node] = self._rows_per_node.get(row.node, 0) + 1
         return ",".join(fields) + "\n"

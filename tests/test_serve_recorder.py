@@ -78,6 +78,39 @@ def test_take_writes_every_row_with_sign_continuity(tmp_path: Path) -> None:
         store.delete(rec.id)
 
 
+def test_joint_columns_follow_every_change_of_value_or_presence(tmp_path: Path) -> None:
+    # the writer formats a value again only when its object changed: rows that share
+    # value objects, change one, lose one or get an equal new float must all be right
+    rng = np.random.default_rng(5)
+    names = [f"j{k}" for k in range(6)]
+    start = rng.normal(0, 50, 6)
+    joints: dict[str, float] = {n: float(v) for n, v in zip(names, start, strict=True)}
+    expected: list[dict[str, str]] = []
+    store = RecordingStore(tmp_path)
+    rec = store.start(start_host_time=100.0, joint_names=names)
+    for i in range(300):
+        joints = dict(joints)  # a new mapping per row; unchanged values keep their object
+        kind = i % 5
+        if kind == 1:
+            joints[names[i % 6]] = float(rng.normal(0, 50))
+        elif kind == 2:
+            joints.pop(names[(i + 1) % 6], None)
+        elif kind == 3:
+            joints[names[(i + 1) % 6]] = float(rng.normal(0, 50))  # back, or new
+        elif kind == 4:
+            name = names[i % 6]
+            if name in joints:
+                joints[name] = float(str(joints[name]))  # equal value, another object
+        r = row(i)
+        r.joints = joints
+        rec.append(r)
+        expected.append({n: "" if n not in joints else format(joints[n], ".7g") for n in names})
+    store.stop(rec.id)
+    with open(store.csv_path(rec.id), newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [{n: r[n] for n in names} for r in rows] == expected
+
+
 @pytest.mark.parametrize("bad", ["..%2F..%2Fetc%2Fpasswd", "../../etc/passwd", "", "x",
                                  "20261213-173000-AB12", "20261213-173000-ab12/..",
                                  "20261213-173000-ab12.csv"])
