@@ -110,7 +110,10 @@ def run(args: argparse.Namespace) -> int:
     def on_signal(signum: int, frame: object) -> None:
         stop.set()
 
+    # both explicitly (as uvicorn does for mocap serve): a shell starting this in the
+    # background hands it SIGINT ignored, and Python then raises no KeyboardInterrupt
     previous = signal.signal(signal.SIGTERM, on_signal)
+    previous_int = signal.signal(signal.SIGINT, on_signal)
     nodes = PtyNodes(simulation, link_dir=link_dir)
     try:
         paths = nodes.start()
@@ -138,6 +141,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         nodes.stop()
         signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGINT, previous_int)
         if temp is not None:
             temp.cleanup()
     return 0
