@@ -27,6 +27,7 @@ from server.domain_errors import ConflictError
 from server.links.sensor_models import SensorErrorSettings
 from server.recorder import recording_columns
 from server.runtime import Runtime, load_body
+from server.scene import recording_panel
 from server.scene.app_hook import attach_scene
 from server.settings import NodeSpec, ServeSettings
 from server.simulated_person import TRUTH_QUATERNION_NAMES, InProcessSimulation
@@ -147,7 +148,8 @@ def test_page_draws_a_skeleton_that_moves(scene_app: SceneApp, page: Any) -> Non
 
 
 def test_record_stop_and_download_csv_from_the_panel(scene_app: SceneApp, page: Any,
-                                                     tmp_path: Path) -> None:
+                                                     tmp_path: Path,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
     runtime = scene_app.runtime
     click(page, "Start recording")
     wait_until(lambda: runtime.recordings.active is not None, timeout_s=30,
@@ -186,6 +188,17 @@ def test_record_stop_and_download_csv_from_the_panel(scene_app: SceneApp, page: 
     joint = header.index("right_elbow_flexion")
     assert any(row[joint] for row in rows)  # joint angles after the T-pose
     save_screenshot(page, "scene_app_recorded")
+    # the details' link streams the same file from disk (GET /api/recordings/ID.csv)
+    with page.expect_download(timeout=60_000) as link_info:
+        page.get_by_role("link", name="CSV file").first.click()
+    linked = tmp_path / "linked.csv"
+    link_info.value.save_as(linked)
+    assert linked.read_bytes() == path.read_bytes()
+    # a take over the panel's limit is not pushed through the websocket: the panel says
+    # to use the link instead
+    monkeypatch.setattr(recording_panel, "PANEL_DOWNLOAD_LIMIT_BYTES", 1024)
+    click(page, "Download CSV")
+    page.get_by_text("Large take: use the CSV link").first.wait_for(timeout=30_000)
 
 
 def test_recordings_page_lists_the_take(scene_app: SceneApp, page: Any) -> None:

@@ -3,6 +3,8 @@ history window, the node table, take labels, and the runtime's segment assignmen
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -11,7 +13,7 @@ from server.recorder import RecordingInfo
 from server.runtime import Runtime
 from server.scene.joint_plot import JointHistory, joint_groups, motion_label, y_range_of
 from server.scene.node_panel import node_row, node_table
-from server.scene.recording_panel import format_duration, take_labels
+from server.scene.recording_panel import format_duration, take_details, take_labels
 from server.settings import ServeSettings
 
 FIVE_NODE_JOINTS = [
@@ -74,6 +76,17 @@ def test_take_labels_are_unique_and_name_the_duration() -> None:
     assert list(labels.values()) == [info.id for info in infos]
     assert all("0:12" in label for label in labels)
     assert format_duration(3725.0) == "1:02:05"
+
+
+def test_take_details_link_the_csv_once_the_take_is_closed() -> None:
+    info = RecordingInfo(id="20261213-173000-ab12", status="complete",
+                         started="2026-12-13T17:30:00+00:00", duration_s=12.5, rows=6000,
+                         nodes=["a", "b"], size_bytes=2048)
+    details = take_details(info)
+    assert "[CSV file](/api/recordings/20261213-173000-ab12.csv)" in details
+    assert "6\u2009000" in details and "2 KB" in details and "a, b" in details
+    running = replace(info, status="running")
+    assert "CSV file" not in take_details(running)  # still growing: no link yet
 
 
 @pytest.fixture

@@ -3,8 +3,11 @@ or delete takes.
 
 Widgets: a state line (not recording / the running take's elapsed time and sample
 count), **Start recording** and **Stop recording**, a dropdown of the takes (newest
-first: local start time, duration, samples), the chosen take's details, **Download
-CSV** (sent straight to the browser that clicked, through viser's file download) and
+first: local start time, duration, samples), the chosen take's details with a
+link to its CSV (streamed from disk by ``GET /api/recordings/ID.csv``), **Download
+CSV** (sent straight to the browser that clicked, through viser's file download, for
+takes up to :data:`PANEL_DOWNLOAD_LIMIT_BYTES`; larger ones are pointed to the link,
+so a long take is never held in memory whole) and
 **Delete take** (after a confirmation in a dialog), and a link to the recordings page
 (``/recordings``). One CSV row is one sample of one node, so "samples" counts rows.
 
@@ -100,17 +103,30 @@ def take_labels(infos: list[RecordingInfo]) -> dict[str, str]:
     return labels
 
 
+#: Largest take Download CSV sends through viser's websocket (it holds the whole file in
+#: memory, in the server and in the browser); larger takes: the streamed link.
+PANEL_DOWNLOAD_LIMIT_BYTES = 32 * 1024 * 1024
+
+
+def csv_link(info: RecordingInfo) -> str:
+    """The take's CSV on the app's own origin (``GET /api/recordings/ID.csv``)."""
+    return f"/api/recordings/{info.id}.csv"
+
+
 def take_details(info: RecordingInfo) -> str:
-    """Markdown details of one take."""
+    """Markdown details of one take (with its CSV link once the take is closed)."""
     nodes = ", ".join(info.nodes) if info.nodes else "none"
     size_kb = info.size_bytes / 1024.0
-    return (
+    text = (
         f"**Take** `{info.id}` ({info.status})  \n"
         f"**Started** {local_start(info.started)}  \n"
         f"**Duration** {info.duration_s:.1f} s · **Samples** {format_count(info.rows)} "
         f"· **File** {size_kb:,.0f} KB  \n"
         f"**Nodes** {nodes}"
     )
+    if info.status != "running":
+        text += f"  \n[CSV file]({csv_link(info)}) (streamed from disk, any size)"
+    return text
 
 
 class RecordingPanel:
@@ -249,6 +265,12 @@ class RecordingPanel:
             return
         try:
             path = self.runtime.recordings.csv_path(rid)
+            size = path.stat().st_size
+            if size > PANEL_DOWNLOAD_LIMIT_BYTES:
+                _notify(event, "Large take: use the CSV link",
+                        f"This take is {size / 2**20:,.0f} MB: the **CSV file** link under "
+                        "its details downloads it straight from disk.")
+                return
             content = path.read_bytes()
         except (NotFoundError, InvalidRequestError, OSError) as exc:
             _notify(event, "Download failed", str(exc), error=True)
