@@ -160,3 +160,19 @@ def test_end_to_end_smoke(tmp_path: Path) -> None:
     records = read_log(tmp_path / "frames.log")
     assert set(np.unique(records["node"]).tolist()) == {0, 1}
     assert np.all(records["write_ns"] >= records["due_ns"] - 5_000_000)
+
+
+def test_profile_path_that_is_a_file_is_refused_before_anything_runs(tmp_path: Path,
+                                                                     capsys) -> None:
+    import argparse
+
+    from server.bench.speed import add_arguments, run
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    not_a_folder = tmp_path / "profile.txt"
+    not_a_folder.write_text("keep me")
+    args = parser.parse_args(["--skip-e2e", "--profile", str(not_a_folder)])
+    assert run(args) == 2
+    assert "is not a folder" in capsys.readouterr().err
+    assert not_a_folder.read_text() == "keep me"

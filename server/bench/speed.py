@@ -377,6 +377,10 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"mocap bench speed: {exc}", file=sys.stderr)
         return 2
+    if args.profile is not None and args.profile.exists() and not args.profile.is_dir():
+        print(f"mocap bench speed: --profile {args.profile} exists and is not a folder",
+              file=sys.stderr)
+        return 2
     duration = 10.0 if args.quick and args.duration == 60.0 else args.duration
     args.duration = duration
     report: dict[str, Any] = {"machine": machine_info(), "command": " ".join(sys.argv)}
