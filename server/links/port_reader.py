@@ -152,16 +152,20 @@ class PortReader:
         assert selector is not None
         next_silence_check = time.monotonic() + POLL_INTERVAL_S
         while True:
-            for key, _ in selector.select(POLL_INTERVAL_S):
-                registration = key.data
-                if registration is None:
-                    self._serve_requests()
-                    continue
-                self._read(registration)
-            now = time.monotonic()
-            if now >= next_silence_check:
-                next_silence_check = now + POLL_INTERVAL_S
-                self._check_silence(now)
+            try:
+                for key, _ in selector.select(POLL_INTERVAL_S):
+                    registration = key.data
+                    if registration is None:
+                        self._serve_requests()
+                        continue
+                    self._read(registration)
+                now = time.monotonic()
+                if now >= next_silence_check:
+                    next_silence_check = now + POLL_INTERVAL_S
+                    self._check_silence(now)
+            except Exception:  # the thread every link depends on must not end
+                log.exception("port reader: unexpected error; carrying on")
+                time.sleep(POLL_INTERVAL_S)
 
     def _read(self, registration: Registration) -> None:
         if registration.failed:
