@@ -6,9 +6,11 @@ ten-second take with every sample, joint angles against the simulator's truth, a
 from __future__ import annotations
 
 import asyncio
+import base64
 import csv
 import io
 import json
+import os
 import socket
 from collections.abc import Iterator
 from pathlib import Path
@@ -155,73 +157,124 @@ def test_tpose_take_and_joint_angles_against_truth(live: tuple[str, Runtime]) ->
         assert np.all(np.sum(q[1:] * q[:-1], axis=1) > 0)
 
 
-def _small_buffer_socket(url: str) -> socket.socket:
-    """A client TCP socket whose receive buffer is small and fixed (no autotuning), so a
-    client that stops reading makes the server's send block within a few messages
-    instead of after megabytes of kernel buffering."""
-    host, port = url.split("//", 1)[1].split("/", 1)[0].rsplit(":", 1)
-    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-    sock.connect((host, int(port)))
-    return sock
+class RawWebSocket:
+    """A WebSocket client on a bare socket that reads only when told to: a browser tab
+    that stalls (client libraries read ahead into their own memory, which would hide
+    what the server does). Receive buffer small and fixed (no autotuning)."""
+
+    def __init__(self, url: str, path: str) -> None:
+        host, port = url.split("//", 1)[1].split("/", 1)[0].rsplit(":", 1)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        self.sock.connect((host, int(port)))
+        key = base64.b64encode(os.urandom(16)).decode()
+        self.sock.sendall(
+            f"GET {path} HTTP/1.1\r\nHost: {host}:{port}\r\nUpgrade: websocket\r\n"
+            f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
+            "Sec-WebSocket-Version: 13\r\n\r\n".encode())
+        self.buf = bytearray()
+        while b"\r\n\r\n" not in self.buf:
+            self.buf += self.sock.recv(4096)
+        head, _, rest = bytes(self.buf).partition(b"\r\n\r\n")
+        assert head.startswith(b"HTTP/1.1 101"), head
+        self.buf = bytearray(rest)
+        self.bytes_received = len(rest)
+
+    def recv_text(self, timeout_s: float = 10.0) -> str:
+        """The next text message (server frames are unmasked; no fragmentation here)."""
+        self.sock.settimeout(timeout_s)
+        while True:
+            frame = self._frame()
+            if frame is not None:
+                return frame
+            chunk = self.sock.recv(65536)
+            assert chunk, "server closed the connection"
+            self.bytes_received += len(chunk)
+            self.buf += chunk
+
+    def _frame(self) -> str | None:
+        b = self.buf
+        if len(b) < 2:
+            return None
+        length, offset = b[1] & 0x7F, 2
+        if length == 126:
+            if len(b) < 4:
+                return None
+            length, offset = int.from_bytes(b[2:4], "big"), 4
+        elif length == 127:
+            if len(b) < 10:
+                return None
+            length, offset = int.from_bytes(b[2:10], "big"), 10
+        if len(b) < offset + length:
+            return None
+        assert b[0] == 0x81, f"expected one text frame, got 0x{b[0]:02x}"
+        text = bytes(b[offset:offset + length]).decode()
+        del b[:offset + length]
+        return text
+
+    def close(self) -> None:
+        self.sock.close()
 
 
-def test_ws_pose_slow_reader_gets_newest_and_does_not_slow_others(
+def test_ws_pose_stalled_reader_gets_newest_and_does_not_slow_others(
         live: tuple[str, Runtime]) -> None:
     url, runtime = live
     ws_url = url.replace("http", "ws") + "/ws/pose"
     backlog_bytes = 2_000_000  # what a per-client queue would hold after the stall
 
-    async def scenario() -> tuple[int, int, int, int]:
+    async def scenario() -> tuple[list[int], int, int, int, int]:
         fast_seqs: list[int] = []
         fast_bytes = 0
         # rate=0: a per-client queue would replay every pose published during the stall
-        async with websockets.connect(ws_url + "?rate=0") as fast, \
-                websockets.connect(ws_url + "?rate=0", sock=_small_buffer_socket(url),
-                                   max_queue=1) as slow:
-            first = json.loads(await slow.recv())
-            assert set(first) >= {"seq", "t", "segments", "joints", "nodes", "truth"}
+        stalled = RawWebSocket(url, "/ws/pose?rate=0")
+        try:
+            async with websockets.connect(ws_url + "?rate=0") as fast:
+                first = json.loads(stalled.recv_text())
+                assert set(first) >= {"seq", "t", "segments", "joints", "nodes", "truth"}
+                received_before = stalled.bytes_received
 
-            async def read_fast() -> None:
-                nonlocal fast_bytes
-                while True:
-                    text = await fast.recv()
-                    fast_bytes += len(text)
-                    fast_seqs.append(json.loads(text)["seq"])
+                async def read_fast() -> None:
+                    nonlocal fast_bytes
+                    while True:
+                        text = await fast.recv()
+                        fast_bytes += len(text)
+                        fast_seqs.append(json.loads(text)["seq"])
 
-            reader = asyncio.create_task(read_fast())
-            published_before = runtime.publisher.snapshot.seq
-            # the slow client reads nothing until the others have been sent 2 MB
-            for _ in range(600):
-                await asyncio.sleep(0.1)
-                if fast_bytes >= backlog_bytes:
-                    break
-            count_during_pause = len(fast_seqs)
-            bytes_during_pause = fast_bytes
-            newest_then = runtime.publisher.snapshot.seq
-            # after the stall: what sits in the bounded socket buffers arrives first,
-            # then the newest pose; never the backlog of the stall
-            slow_seqs: list[int] = []
-            slow_bytes = 0
-            while not slow_seqs or slow_seqs[-1] < newest_then:
-                text = await slow.recv()
-                slow_bytes += len(text)
-                slow_seqs.append(json.loads(text)["seq"])
-            reader.cancel()
-            # the fast client kept up with what was published while the other stalled
-            published = newest_then - published_before
-            assert published >= 50 and count_during_pause >= 0.5 * published - 1, (
-                count_during_pause, published)
-            assert fast_seqs == sorted(set(fast_seqs))
-            assert slow_seqs == sorted(set(slow_seqs))
-            return len(slow_seqs), slow_bytes, published, bytes_during_pause
+                reader = asyncio.create_task(read_fast())
+                published_before = runtime.publisher.snapshot.seq
+                # the stalled client reads nothing until the other has been sent 2 MB
+                for _ in range(600):
+                    await asyncio.sleep(0.1)
+                    if fast_bytes >= backlog_bytes:
+                        break
+                count_during_pause = len(fast_seqs)
+                bytes_during_pause = fast_bytes
+                newest_then = runtime.publisher.snapshot.seq
+                # after the stall: what sat in the bounded socket buffers arrives first,
+                # then the newest pose; never the backlog of the stall
+                stalled_seqs: list[int] = []
+                while not stalled_seqs or stalled_seqs[-1] < newest_then:
+                    stalled_seqs.append(json.loads(
+                        await asyncio.to_thread(stalled.recv_text))["seq"])
+                stale_bytes = stalled.bytes_received - received_before
+                reader.cancel()
+        finally:
+            stalled.close()
+        # the fast client kept up with what was published while the other stalled
+        published = newest_then - published_before
+        assert published >= 50 and count_during_pause >= 0.5 * published - 1, (
+            count_during_pause, published)
+        assert fast_seqs == sorted(set(fast_seqs))
+        return stalled_seqs, stale_bytes, published, bytes_during_pause, newest_then
 
-    slow_count, slow_bytes, published, bytes_during_pause = asyncio.run(scenario())
+    stalled_seqs, stale_bytes, published, bytes_during_pause, newest = asyncio.run(scenario())
     assert bytes_during_pause >= backlog_bytes, "the stall was too short to tell a queue apart"
+    assert stalled_seqs == sorted(set(stalled_seqs)) and stalled_seqs[-1] >= newest
     # coalescing: the stalled client skipped poses (a queue would replay all of them);
-    # what it still receives stale is what the socket buffers on both sides held
-    assert slow_count < published, (slow_count, published)
-    assert slow_bytes < bytes_during_pause, (slow_bytes, bytes_during_pause)
+    # what it receives stale is what the bounded buffers held: the server's 16 KiB write
+    # limit and socket buffer, and this client's small receive buffer (measured: ~30 KB)
+    assert len(stalled_seqs) < 0.2 * published, (len(stalled_seqs), published)
+    assert stale_bytes < 150_000, stale_bytes
 
 
 def test_ws_rejects_bad_rate(live: tuple[str, Runtime]) -> None:
