@@ -41,6 +41,7 @@ from fusion.network_calibration import CalibrationRefused, NetworkCalibration
 from fusion.pose import solve_pose
 from fusion.pose_plan import JointAngleTracker
 from fusion.quaternion import conjugate, multiply, yaw_of
+from fusion.reversed_heading import ReversedHeadingCheck
 from server.calibration_store import CalibrationStore
 from server.domain_errors import ConflictError, InvalidRequestError, NotFoundError
 from server.links.sample import Ack, Identity, Message, Sample, Status
@@ -173,6 +174,9 @@ class Runtime:
         self._q_person: dict[str, np.ndarray] = {}
         #: Most pose solves per second (the display and /ws/pose need <= 60).
         self.pose_rate_hz = 100.0
+        #: Knees bending the wrong way: the heading is probably 180 deg off.
+        self._heading_check = ReversedHeadingCheck()
+        self._heading_checked_for: Any = None
 
         self.body = load_body(settings.body, height_m=settings.height_m)
         self._solve_pose = solve_pose
@@ -547,6 +551,7 @@ class Runtime:
         else:
             # the newest q_person_segment of every calibrated segment (kept per sample)
             pose = self._solve_pose(self.body, self._q_person)
+            self._check_heading(calibration, pose.joints)
         self._pose_seq += 1
         self.publisher.publish(PoseSnapshot(
             seq=self._pose_seq,
@@ -560,6 +565,26 @@ class Runtime:
         self._pose_solved_at = started
         took = time.monotonic() - started
         self._pose_next_time = started + max(1.0 / self.pose_rate_hz, 2.0 * took)
+
+    def _check_heading(self, calibration: Any, joints: Mapping[str, float]) -> None:
+        """Watch the knees for the sign of a reversed heading (a new calibration starts
+        the watch again; a pending heading is not judged)."""
+        check = self._heading_check
+        if calibration is not self._heading_checked_for:
+            check.reset()
+            self._heading_checked_for = calibration
+        if not calibration_pending(calibration) and not check.suspected:
+            if check.update(self._pipeline_now(), joints):
+                log.warning("%s", check.message())
+
+    def warnings(self) -> list[str]:
+        """What the user should know about the data now (``GET /api/status``)."""
+        message = self._heading_check.message()
+        calibration = self._calibration
+        if message is None or calibration is None or calibration is not (
+                self._heading_checked_for):
+            return []
+        return [message]
 
     # -- simulation truth -------------------------------------------------------------
 
@@ -654,6 +679,7 @@ class Runtime:
             "recording": None if rec is None else {
                 "id": rec.id, "elapsed_s": round(rec.elapsed_s, 3), "rows": rec.rows},
             "pose_seq": self.publisher.snapshot.seq,
+            "warnings": self.warnings(),
         }
 
     # ------------------------------------------------------------------ node commands

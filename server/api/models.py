@@ -51,6 +51,10 @@ class ServerStatus(BaseModel):
     body_calibrated: bool = Field(description="A T-pose (network) calibration is in force.")
     recording: RecordingState | None
     pose_seq: int = Field(description="Sequence number of the newest pose.")
+    warnings: list[str] = Field(
+        default_factory=list,
+        description="What the user should know about the data now, in plain words (e.g. "
+                    "knees bending the wrong way: the heading looks reversed).")
 
 
 # -- nodes ------------------------------------------------------------------------------

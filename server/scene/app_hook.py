@@ -183,6 +183,7 @@ def _build(app: FastAPI, runtime: Runtime, viser_server: viser.ViserServer,
             nodes_connected=status["nodes_connected"], nodes_total=status["nodes_total"],
             recording=recording_text(runtime.recordings), filter_name=status["filter"],
             body_calibrated=status["body_calibrated"], simulated=runtime.has_truth,
+            warnings=status.get("warnings", ()),
         )
 
     update_status()

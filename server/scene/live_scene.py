@@ -162,10 +162,11 @@ def format_status(
     filter_name: str | None = None,
     body_calibrated: bool | None = None,
     simulated: bool = False,
+    warnings: Sequence[str] = (),
 ) -> str:
     """The status line as markdown: ``Nodes 5/5 · Recording take-3 0:12 · Filter paper``
     (then ``T-pose done|needed`` when ``body_calibrated`` is given, and ``Simulated
-    person`` when ``simulated``)."""
+    person`` when ``simulated``), then each warning on a line of its own."""
     parts = [f"**Nodes** {nodes_connected}/{nodes_total} connected"]
     parts.append(f"**Recording** {recording}" if recording else "**Recording** off")
     if filter_name:
@@ -174,7 +175,10 @@ def format_status(
         parts.append("**T-pose** done" if body_calibrated else "**T-pose** needed")
     if simulated:
         parts.append("**Simulated person**")
-    return " · ".join(parts)
+    line = " · ".join(parts)
+    for warning in warnings:
+        line += f"\n\n**Warning:** {warning}"
+    return line
 
 
 class LiveScene:
@@ -387,6 +391,7 @@ class LiveScene:
         filter_name: str | None = None,
         body_calibrated: bool | None = None,
         simulated: bool = False,
+        warnings: Sequence[str] = (),
     ) -> None:
         """Replace the status line (see :func:`format_status`); any thread. Nothing is
         sent when the text is unchanged."""
@@ -397,6 +402,7 @@ class LiveScene:
             filter_name=filter_name,
             body_calibrated=body_calibrated,
             simulated=simulated,
+            warnings=warnings,
         )
         if content != self.status.content:
             self.status.content = content
