@@ -20,6 +20,7 @@ from fusion.magcal import (
 )
 from fusion.network_calibration import CalibrationRefused, NetworkCalibration
 from fusion.pose import BodyPose, SegmentPose, solve_pose
+from fusion.reversed_heading import ReversedHeadingCheck, ReversedHeadingSettings
 from fusion.synthetic_motion import SyntheticPerson
 from fusion.tpose import (
     StillnessSettings,
@@ -39,6 +40,8 @@ __all__ = [
     "MagCalibrationError",
     "NetworkCalibration",
     "OrientationErrors",
+    "ReversedHeadingCheck",
+    "ReversedHeadingSettings",
     "Segment",
     "SegmentPose",
     "StillnessSettings",
