@@ -185,6 +185,16 @@ def _fmt_vec(v: np.ndarray | None, n: int) -> str:
     return _template(n) % tuple(v.tolist())
 
 
+_RAW_TEMPLATE = _template(9)
+
+
+def _fmt_raw(gyr: np.ndarray | None, acc: np.ndarray | None, mag: np.ndarray | None) -> str:
+    """The nine gyr/acc/mag fields: one formatting call when all three are there."""
+    if gyr is not None and acc is not None and mag is not None:
+        return _RAW_TEMPLATE % (*gyr.tolist(), *acc.tolist(), *mag.tolist())
+    return ",".join((_fmt_vec(gyr, 3), _fmt_vec(acc, 3), _fmt_vec(mag, 3)))
+
+
 _UNSET = object()
 
 
@@ -409,7 +419,7 @@ class Recorder:
             row.segment,
             "" if row.seq is None else str(row.seq),
             "" if row.node_time_us is None else str(row.node_time_us),
-            _fmt_vec(row.gyr, 3), _fmt_vec(row.acc, 3), _fmt_vec(row.mag, 3),
+            _fmt_raw(row.gyr, row.acc, row.mag),
             ",,," if q is None else _QUATERNION % sign("q" + row.node, q.tolist()),
             ",,," if p is None else _QUATERNION % sign("p" + row.node, p.tolist()),
         ]
