@@ -1119,7 +1119,9 @@ class Runtime:
             except NotImplementedError:
                 detail = f"protocol {node.spec.protocol} cannot store a calibration: " \
                          "applied on the host"
-            except LinkError as exc:
+            except (LinkError, ValueError) as exc:
+                # ValueError: the device cannot hold this calibration (WitMotion stores
+                # hard-iron offsets only); the host applies it, which is as good
                 detail = f"not written to the node ({exc}): applied on the host"
         node.mag_fit = None
         return {"node": name, "identity": node.key,

@@ -235,3 +235,38 @@ def test_emulator_obeys_rate_and_stop_commands() -> None:
     assert emu.rate_hz == 50
     emu._obey(bytes.fromhex("FF AA 03 0D 00"))
     assert emu._streaming is False
+
+
+def test_accepting_a_soft_iron_fit_on_a_witmotion_node_keeps_it_on_the_host(tmp_path) -> None:
+    # a WitMotion board stores hard-iron offsets only: writing a general fit is refused
+    # by the adapter (ValueError), and accepting it must still apply and save it
+    from fusion.magcal import fit_magnetometer
+    from server.links.witmotion import WitMotionCommands
+    from server.runtime import Runtime
+    from server.settings import NodeSpec, ServeSettings
+
+    rng = np.random.default_rng(3)
+    directions = rng.normal(size=(3000, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    soft = np.array([[1.2, 0.1, 0.0], [0.1, 0.9, 0.05], [0.0, 0.05, 1.05]])
+    raw = 48.0 * directions @ soft.T + np.array([20.0, -10.0, 5.0])
+    fit = fit_magnetometer(raw)
+
+    class WitMotionLink:  # what the runtime uses of a NodeLink
+        connected = True
+        commands = WitMotionCommands()
+
+        def write_mag_calibration(self, soft_iron, hard_iron, *, timeout_s=1.0):
+            return self.commands.write_mag_calibration(soft_iron, hard_iron)
+
+    runtime = Runtime(ServeSettings(data_dir=tmp_path, nodes=(
+        NodeSpec(name="right_forearm", url="/dev/null", protocol="witmotion"),)))
+    node = runtime._node("right_forearm")
+    node.link = WitMotionLink()
+    node.mag_fit = fit
+    accepted = runtime.mag_accept("right_forearm")
+    assert not accepted["written_to_node"]
+    assert "hard-iron offsets only" in accepted["node_detail"]
+    assert "applied on the host" in accepted["node_detail"]
+    assert node.pipeline.mag_calibration is fit
+    assert (tmp_path / accepted["saved_to"]).exists()
