@@ -699,6 +699,8 @@ class Runtime:
             ack = send(node.link)
         except NotImplementedError as exc:
             raise NodeUnavailable(f"node {name} ({node.spec.protocol}): {exc}") from exc
+        except ValueError as exc:  # the protocol cannot express this command's arguments
+            raise InvalidRequestError(f"node {name} ({node.spec.protocol}): {exc}") from exc
         except CommandRejected as exc:
             return {"node": name, "command": label, "ok": False, "detail": str(exc)}
         except LinkError as exc:
