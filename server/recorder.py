@@ -241,6 +241,8 @@ class _SignContinuity:
 
 
 _STOP = object()
+#: Rows the writer derives and formats between two offers of the GIL (about 1 ms).
+YIELD_EVERY_ROWS = 32
 
 #: Completes a batch of rows in place before they are written (writer thread): joint
 #: angles from ``q_person_segments``, ``truth`` in simulation; vectorised over the batch.
@@ -389,13 +391,19 @@ class Recorder:
                 if batch[-1] is _STOP:
                     batch.pop()
                     stop = True
-                if self._fill_rows is not None and batch:
-                    try:
-                        self._fill_rows(batch)
-                    except Exception:  # derived columns lost, never the rows
-                        log.exception("recording %s: cannot derive joint/truth columns",
-                                      self.id)
-                lines = [self._format(row) for row in batch]
+                lines: list[str] = []
+                for start in range(0, len(batch), YIELD_EVERY_ROWS):
+                    chunk = batch[start:start + YIELD_EVERY_ROWS]
+                    if self._fill_rows is not None:
+                        try:
+                            self._fill_rows(chunk)
+                        except Exception:  # derived columns lost, never the rows
+                            log.exception("recording %s: cannot derive joint/truth columns",
+                                          self.id)
+                    lines += [self._format(row) for row in chunk]
+                    # let the pipeline have the GIL now rather than at the next forced
+                    # switch (5 ms): a batch takes milliseconds of Python
+                    time.sleep(0)
                 if lines:
                     self._file.write("".join(lines))
                     self._file.flush()
