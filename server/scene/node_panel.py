@@ -22,6 +22,7 @@ from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any, Protocol
 
 from server.domain_errors import ConflictError, InvalidRequestError, NotFoundError
+from server.scene.notifications import notify
 
 if TYPE_CHECKING:
     import viser
@@ -190,12 +191,12 @@ class NodePanel:
         try:
             result = self.runtime.identify(name)
         except (ConflictError, NotFoundError) as exc:
-            _notify(event, f"{plain(name)}: no answer", str(exc), error=True)
+            notify(event, f"{plain(name)}: no answer", str(exc), error=True)
             return
         if result.get("ok"):
-            _notify(event, f"{plain(name)} identified", result.get("detail") or "ok")
+            notify(event, f"{plain(name)} identified", result.get("detail") or "ok")
         else:
-            _notify(event, f"{plain(name)} refused", result.get("detail") or "", error=True)
+            notify(event, f"{plain(name)} refused", result.get("detail") or "", error=True)
 
     def _on_move(self, event: Any) -> None:
         name = self.chosen_node
@@ -204,14 +205,14 @@ class NodePanel:
         try:
             result = self.runtime.assign_segment(name, segment)
         except (ConflictError, NotFoundError, InvalidRequestError) as exc:
-            _notify(event, "Node not moved", str(exc), error=True)
+            notify(event, "Node not moved", str(exc), error=True)
             return
         moved = result.get("moved") or {}
         if not moved:
-            _notify(event, "Nothing to change", f"{plain(name)} is already there")
+            notify(event, "Nothing to change", f"{plain(name)} is already there")
             return
         text = "; ".join(f"{plain(n)} now on {plain(s)}" for n, s in moved.items())
-        _notify(event, "Node moved", f"{text}. Capture the T-pose again.")
+        notify(event, "Node moved", f"{text}. Capture the T-pose again.")
         if self.on_moved is not None:
             self.on_moved()
         self.refresh()
@@ -219,10 +220,3 @@ class NodePanel:
     def close(self) -> None:
         self.folder.remove()
 
-
-def _notify(event: Any, title: str, body: str, *, error: bool = False) -> None:
-    client = getattr(event, "client", None)
-    if client is None:
-        return
-    client.add_notification(title, body, auto_close_seconds=12.0 if error else 6.0,
-                            color="red" if error else "green")

@@ -25,6 +25,7 @@ from datetime import datetime
 from typing import TYPE_CHECKING, Any, Protocol
 
 from server.domain_errors import ConflictError, InvalidRequestError, NotFoundError
+from server.scene.notifications import notify
 
 if TYPE_CHECKING:
     import viser
@@ -235,7 +236,7 @@ class RecordingPanel:
             try:
                 recorder = self.runtime.start_recording()
             except ConflictError as exc:
-                _notify(event, "Recording not started", str(exc), error=True)
+                notify(event, "Recording not started", str(exc), error=True)
                 return
             log.info("recording %s started from the panel", recorder.id)
         self.refresh()
@@ -249,13 +250,13 @@ class RecordingPanel:
             try:
                 self.runtime.stop_recording(active.id)
             except (ConflictError, NotFoundError) as exc:
-                _notify(event, "Recording not stopped", str(exc), error=True)
+                notify(event, "Recording not stopped", str(exc), error=True)
                 return
             self.refresh()
             self._refresh_takes(select=active.id)
             info = self._infos.get(active.id)
             if info is not None:
-                _notify(event, "Take saved",
+                notify(event, "Take saved",
                         f"{info.duration_s:.1f} s, {format_count(info.rows)} samples")
 
     def _on_download(self, event: Any) -> None:
@@ -267,13 +268,13 @@ class RecordingPanel:
             path = self.runtime.recordings.csv_path(rid)
             size = path.stat().st_size
             if size > PANEL_DOWNLOAD_LIMIT_BYTES:
-                _notify(event, "Large take: use the CSV link",
+                notify(event, "Large take: use the CSV link",
                         f"This take is {size / 2**20:,.0f} MB: the **CSV file** link under "
                         "its details downloads it straight from disk.")
                 return
             content = path.read_bytes()
         except (NotFoundError, InvalidRequestError, OSError) as exc:
-            _notify(event, "Download failed", str(exc), error=True)
+            notify(event, "Download failed", str(exc), error=True)
             self.refresh()
             return
         client.send_file_download(path.name, content, save_immediately=True)
@@ -295,7 +296,7 @@ class RecordingPanel:
             try:
                 self.runtime.recordings.delete(rid)
             except (ConflictError, NotFoundError, InvalidRequestError) as exc:
-                _notify(inner, "Not deleted", str(exc), error=True)
+                notify(inner, "Not deleted", str(exc), error=True)
             self.refresh()
 
         confirm.on_click(do_delete)
@@ -305,11 +306,3 @@ class RecordingPanel:
         """Remove the folder and its widgets."""
         self.folder.remove()
 
-
-def _notify(event: Any, title: str, body: str, *, error: bool = False) -> None:
-    """A toast for the client that clicked (nothing when there is none)."""
-    client = getattr(event, "client", None)
-    if client is None:
-        return
-    client.add_notification(title, body, auto_close_seconds=6.0 if not error else 12.0,
-                            color="red" if error else "green")
