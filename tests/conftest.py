@@ -1,9 +1,12 @@
-"""Shared fixtures: where the shared data lives (DESIGN.md: ../shared or MOCAP_SHARED_DIR)."""
+"""Shared fixtures: where the shared data lives (DESIGN.md: ../shared or MOCAP_SHARED_DIR),
+and a viser server for the scene tests."""
 
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -32,3 +35,17 @@ def broad_dir() -> Path:
             " beside the checkout"
         )
     return d
+
+
+@pytest.fixture
+def viser_server() -> Iterator[Any]:
+    """A viser server on a free loopback port (``server.scene.viser_bridge``), stopped after
+    the test; skips when viser is not installed."""
+    pytest.importorskip("viser")
+    from server.scene.viser_bridge import start_viser_server
+
+    server = start_viser_server()
+    try:
+        yield server
+    finally:
+        server.stop()

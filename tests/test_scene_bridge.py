@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import urllib.error
 import urllib.request
-from collections.abc import Iterator
 
 import pytest
 from browser_support import (
@@ -26,14 +25,6 @@ from server.scene.viser_bridge import ViserBridge, mount_viser, start_viser_serv
 viser = pytest.importorskip("viser")
 SUBPROTOCOL = f"viser-v{viser.__version__}"
 
-
-@pytest.fixture
-def viser_server() -> Iterator[viser.ViserServer]:
-    server = start_viser_server()
-    try:
-        yield server
-    finally:
-        server.stop()
 
 
 @pytest.fixture

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import threading
-from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -34,7 +33,7 @@ from server.scene.skeleton_meshes import (
     unit_limb_mesh,
     unit_sphere_mesh,
 )
-from server.scene.viser_bridge import mount_viser, start_viser_server
+from server.scene.viser_bridge import mount_viser
 
 viser = pytest.importorskip("viser")
 from viser._scene_handles import SceneNodeHandle  # noqa: E402  (the setter spy's target)
@@ -42,14 +41,6 @@ from viser._scene_handles import SceneNodeHandle  # noqa: E402  (the setter spy'
 FULL_BODY = preset("full_body")
 FIVE_NODE = preset("five_node")
 
-
-@pytest.fixture
-def viser_server() -> Iterator[viser.ViserServer]:
-    server = start_viser_server()
-    try:
-        yield server
-    finally:
-        server.stop()
 
 
 def _instance_vertices(layout: SkeletonLayout, pose: Any, name: str) -> np.ndarray:

@@ -3,11 +3,8 @@ lacks follow their nearest posed ancestor in their rest pose, grey; display only
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import numpy as np
 import pytest
-import viser
 
 from fusion import quaternion as quat
 from fusion.body import PAPER_NODE_SEGMENTS, preset
@@ -15,19 +12,10 @@ from fusion.pose import solve_pose
 from server.scene.live_scene import LiveScene
 from server.scene.mannequin import Mannequin
 from server.scene.skeleton_meshes import UNINSTRUMENTED_GREY
-from server.scene.viser_bridge import start_viser_server
 
 FULL_BODY = preset("full_body")
 FIVE_NODE = preset("five_node")
 
-
-@pytest.fixture
-def viser_server() -> Iterator[viser.ViserServer]:
-    server = start_viser_server()
-    try:
-        yield server
-    finally:
-        server.stop()
 
 
 def _arrays(pose, names):

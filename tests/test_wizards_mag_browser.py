@@ -28,7 +28,7 @@ from tests.browser_support import (
     save_screenshot,
     wait_until,
 )
-from tests.wizards_support import HANDHELD, click, open_app, wizard_app
+from tests.wizards_support import HANDHELD, click, fold_folder, open_app, wizard_app
 
 #: The wizard's bar: RMS error of the fit, % of the field M.
 RMS_LIMIT_PERCENT = 2.0
@@ -36,22 +36,6 @@ RMS_LIMIT_PERCENT = 2.0
 CALIBRATION_TOLERANCE = 0.02
 #: A brisk turn (about 5 rad/s), so one pole-to-pole sweep takes 12 s.
 TUMBLING = TumblingSettings(pole_to_pole_s=12.0, azimuth_rate_rad_s=5.0)
-
-
-def _fold(page: Any, folder: str) -> None:
-    """Fold a panel folder by clicking its header (a div whose own text is the label)."""
-    folded = page.evaluate(
-        """(label) => {
-            const headers = [...document.querySelectorAll('div')].filter(d =>
-                d.style.cursor === 'pointer' && d.firstChild &&
-                d.firstChild.nodeType === Node.TEXT_NODE &&
-                d.firstChild.textContent.trim() === label);
-            headers.forEach(h => h.click());
-            return headers.length;
-        }""",
-        folder,
-    )
-    assert folded == 1, f"found {folded} folder headers named {folder!r}"
 
 
 def _choose_node(page: Any, current: str, node: str) -> None:
@@ -65,7 +49,7 @@ def test_mag_wizard_calibrates_a_strongly_distorted_node(tmp_path: Path) -> None
     with wizard_app(tmp_path, handheld=TUMBLING) as app, chromium_page() as page:
         open_app(page, app.base_url)
         dismiss_notifications(page)
-        _fold(page, "T-pose calibration")
+        fold_folder(page, "T-pose calibration")
         flow = app.wizards.mag.flow
         assert not app.runtime.node_info(HANDHELD)["mag_calibrated"]
 

@@ -29,7 +29,7 @@ from tests.browser_support import (
     save_screenshot,
     wait_until,
 )
-from tests.wizards_support import click, open_app, wizard_app
+from tests.wizards_support import click, fold_folder, open_app, wizard_app
 
 #: Seconds the simulated person holds the T-pose at the start.
 HOLD_S = 25.0
@@ -84,22 +84,6 @@ def _panel_text(page: Any) -> str:
     return str(page.evaluate("() => document.body.innerText"))
 
 
-def _collapse(page: Any, folder: str) -> None:
-    """Fold a panel folder by clicking its header (a div whose own text is the label)."""
-    folded = page.evaluate(
-        """(label) => {
-            const headers = [...document.querySelectorAll('div')].filter(d =>
-                d.style.cursor === 'pointer' && d.firstChild &&
-                d.firstChild.nodeType === Node.TEXT_NODE &&
-                d.firstChild.textContent.trim() === label);
-            headers.forEach(h => h.click());
-            return headers.length;
-        }""",
-        folder,
-    )
-    assert folded == 1, f"found {folded} folder headers named {folder!r}"
-
-
 def test_tpose_wizard_calibrates_during_the_tpose_and_refuses_while_moving(tmp_path: Path) -> None:
     require_chromium()
     with (
@@ -115,7 +99,7 @@ def test_tpose_wizard_calibrates_during_the_tpose_and_refuses_while_moving(tmp_p
         sim = app.simulation.simulation
         open_app(page, app.base_url)
         dismiss_notifications(page)
-        _collapse(page, "Magnetometer calibration")
+        fold_folder(page, "Magnetometer calibration")
         save_screenshot(page, "tpose_wizard_1_instructions")
         # the subject walks in: the person starts in the T-pose (screenshots of a live
         # scene are slow in software WebGL, so none until the capture)

@@ -142,6 +142,22 @@ def open_app(page: Any, base_url: str) -> None:
     page.get_by_text("T-pose calibration").first.wait_for(timeout=90_000)
 
 
+def fold_folder(page: Any, folder: str) -> None:
+    """Fold a panel folder by clicking its header (a div whose own text is the label)."""
+    folded = page.evaluate(
+        """(label) => {
+            const headers = [...document.querySelectorAll('div')].filter(d =>
+                d.style.cursor === 'pointer' && d.firstChild &&
+                d.firstChild.nodeType === Node.TEXT_NODE &&
+                d.firstChild.textContent.trim() === label);
+            headers.forEach(h => h.click());
+            return headers.length;
+        }""",
+        folder,
+    )
+    assert folded == 1, f"found {folded} folder headers named {folder!r}"
+
+
 def click(page: Any, label: str, *, timeout_s: float = 20.0) -> None:
     """Click the enabled, visible button named ``label`` (exact text)."""
     from tests.browser_support import save_screenshot
