@@ -63,21 +63,43 @@ class GyroFitSettings:
 
 class GyroIntegrator:
     """Integrates a node's gyroscope into ``q_ref_sensor`` (the reference frame is the
-    sensor frame at the first sample): ``q <- q * exp(omega dt / 2)``."""
+    sensor frame at the first sample): ``q <- q * exp(omega dt / 2)``.
+
+    One sample at a time on Python floats: numpy's per-call overhead on 4-vectors is
+    ten times the arithmetic, and this runs for every sample of every node."""
 
     def __init__(self) -> None:
-        self.q = np.array([1.0, 0.0, 0.0, 0.0])
+        self._q = (1.0, 0.0, 0.0, 0.0)
         self._t: float | None = None
 
+    @property
+    def q(self) -> FloatArray:
+        """``q_ref_sensor`` [w, x, y, z] now (a new array)."""
+        return np.array(self._q)
+
     def update(self, t: float, gyr: ArrayLike) -> FloatArray:
-        w = np.asarray(gyr, dtype=np.float64)
-        if self._t is not None and np.all(np.isfinite(w)):
-            dt = float(t) - self._t
+        """Integrate the rate ``gyr`` (rad/s, sensor frame) up to ``t`` s; the new ``q``."""
+        wx, wy, wz = (float(c) for c in gyr)  # type: ignore[union-attr]
+        t = float(t)
+        if self._t is not None and math.isfinite(wx + wy + wz):
+            dt = t - self._t
             if 0.0 < dt <= 0.5:
-                # body-frame rate: q_ref_sensor(t + dt) = q_ref_sensor(t) * exp(w dt)
-                self.q = quat.normalize(quat.multiply(self.q, quat.from_rotation_vector(w * dt)))
-        self._t = float(t)
-        return self.q
+                # body-frame rate: q_ref_sensor(t + dt) = q_ref_sensor(t) * exp(w dt),
+                # exp(r) = [cos(|r|/2), sin(|r|/2) r / |r|] (Taylor series near zero)
+                rx, ry, rz = wx * dt, wy * dt, wz * dt
+                angle = math.sqrt(rx * rx + ry * ry + rz * rz)
+                k = 0.5 - angle * angle / 48.0 if angle < 1e-8 else math.sin(0.5 * angle) / angle
+                ew, ex, ey, ez = math.cos(0.5 * angle), k * rx, k * ry, k * rz
+                qw, qx, qy, qz = self._q
+                # Hamilton product q * e, then normalised
+                nw = qw * ew - qx * ex - qy * ey - qz * ez
+                nx = qw * ex + qx * ew + qy * ez - qz * ey
+                ny = qw * ey - qx * ez + qy * ew + qz * ex
+                nz = qw * ez + qx * ey - qy * ex + qz * ew
+                norm = math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+                self._q = (nw / norm, nx / norm, ny / norm, nz / norm)
+        self._t = t
+        return np.array(self._q)
 
 
 def pair_indices(t: FloatArray, q_ref_sensor: FloatArray, settings: GyroFitSettings

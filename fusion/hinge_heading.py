@@ -45,14 +45,28 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ahrs_mocap.fusion import quaternion as quat
-
 HingeKind = Literal["one_axis", "two_axis"]
 HeadingAid = Literal["auto", "magnetometer", "constraints"]
 HEADING_AIDS: tuple[str, ...] = ("auto", "magnetometer", "constraints")
 
 _Y = np.array([0.0, 1.0, 0.0])
 _Z = np.array([0.0, 0.0, 1.0])
+
+#: The two-axis cost's search grid (rad) and its cosines and sines, computed once.
+_GRID = np.linspace(-math.pi, math.pi, 144, endpoint=False)
+_GRID_C, _GRID_S = np.cos(_GRID), np.sin(_GRID)
+_GRID_CC, _GRID_CS, _GRID_SS = _GRID_C * _GRID_C, _GRID_C * _GRID_S, _GRID_S * _GRID_S
+
+
+def _rotated(q: ArrayLike, v: tuple[float, float, float]) -> tuple[float, float, float]:
+    """``q * [0, v] * conj(q)`` on floats (one pose at a time: numpy's per-call cost on
+    3-vectors is many times the arithmetic)."""
+    w, x, y, z = (float(c) for c in q)  # type: ignore[union-attr]
+    vx, vy, vz = v
+    # t = 2 (u x v), v' = v + w t + u x t  (u = [x, y, z])
+    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
+    return (vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz),
+            vz + w * tz + (x * ty - y * tx))
 
 
 @dataclass(frozen=True, slots=True)
@@ -67,6 +81,16 @@ class HingeSpec:
     parent_axis: np.ndarray
     child_axis: np.ndarray
     k: float
+
+    @property
+    def parent_axis_tuple(self) -> tuple[float, float, float]:
+        x, y, z = (float(c) for c in self.parent_axis)
+        return x, y, z
+
+    @property
+    def child_axis_tuple(self) -> tuple[float, float, float]:
+        x, y, z = (float(c) for c in self.child_axis)
+        return x, y, z
 
 
 #: Joints treated as hinges, keyed by the child segment without its side prefix.
@@ -115,18 +139,21 @@ class HingeHeadingEstimator:
     delta: float = 0.0
     confidence: float = 0.0
     #: [weight, A, B, Saa, Sab, Sbb, Sae, Sbe, See]
-    _s: np.ndarray = field(default_factory=lambda: np.zeros(9))
+    _s: list[float] = field(default_factory=lambda: [0.0] * 9)
 
     def update(self, q_parent: ArrayLike, q_child: ArrayLike, dt: float) -> tuple[float, float]:
-        u = quat.rotate(q_parent, self.spec.parent_axis)
-        v = quat.rotate(q_child, self.spec.child_axis)
-        a = float(u[0] * v[0] + u[1] * v[1])
-        b = float(u[1] * v[0] - u[0] * v[1])
-        e = float(u[2] * v[2] - self.spec.k)
+        spec = self.spec
+        u = _rotated(q_parent, spec.parent_axis_tuple)
+        v = _rotated(q_child, spec.child_axis_tuple)
+        a = u[0] * v[0] + u[1] * v[1]
+        b = u[1] * v[0] - u[0] * v[1]
+        e = u[2] * v[2] - spec.k
         # exponential window: every sum decays by exp(-dt / tau) per step
-        self._s *= math.exp(-max(float(dt), 0.0) / self.time_constant_s)
-        self._s += np.array([1.0, a, b, a * a, a * b, b * b, a * e, b * e, e * e])
-        if self.spec.kind == "one_axis":
+        decay = math.exp(-max(float(dt), 0.0) / self.time_constant_s)
+        sums = self._s
+        for index, term in enumerate((1.0, a, b, a * a, a * b, b * b, a * e, b * e, e * e)):
+            sums[index] = sums[index] * decay + term
+        if spec.kind == "one_axis":
             self._solve_one_axis()
         else:
             self._solve_two_axis()
@@ -140,43 +167,51 @@ class HingeHeadingEstimator:
         self.delta = math.atan2(big_b, big_a)
         self.confidence = min(1.0, math.hypot(big_a, big_b) / w / 0.5)
 
-    def _cost(self, d: np.ndarray) -> np.ndarray:
+    def _cost(self, d: float) -> float:
         _, _, _, saa, sab, sbb, sae, sbe, see = self._s
-        c, s = np.cos(d), np.sin(d)
+        c, s = math.cos(d), math.sin(d)
         # J = sum (a c + b s + e)^2
         return c * c * saa + 2 * c * s * sab + s * s * sbb + 2 * c * sae + 2 * s * sbe + see
+
+    def _grid_cost(self) -> np.ndarray:
+        """The cost on the search grid :data:`_GRID` (the same formula as :meth:`_cost`)."""
+        _, _, _, saa, sab, sbb, sae, sbe, see = self._s
+        return (_GRID_CC * saa + 2 * _GRID_CS * sab + _GRID_SS * sbb + 2 * _GRID_C * sae
+                + 2 * _GRID_S * sbe + see)
 
     def _solve_two_axis(self) -> None:
         w = self._s[0]
         if w <= 0.0:
             return
-        grid = np.linspace(-math.pi, math.pi, 144, endpoint=False)
-        cost = self._cost(grid)
+        grid = _GRID
+        cost = self._grid_cost()
         # local minima on the circular grid
         minima = np.nonzero((cost <= np.roll(cost, 1)) & (cost <= np.roll(cost, -1)))[0]
-        order = minima[np.argsort(cost[minima])]
+        order = minima[np.argsort(cost[minima])].tolist()
+        costs = cost.tolist()
         # minima about as deep as the best are told apart by continuity: the one
         # nearest the previous estimate (0 at first: the magnetometer's heading)
         close = [i for i in order
-                 if (cost[i] - cost[order[0]]) / w < 0.5 * self.curvature_scale]
+                 if (costs[i] - costs[order[0]]) / w < 0.5 * self.curvature_scale]
         nearest = min(close, key=lambda i: abs(
-            (grid[i] - self.delta + math.pi) % (2 * math.pi) - math.pi))
+            (float(grid[i]) - self.delta + math.pi) % (2 * math.pi) - math.pi))
         best = float(grid[nearest])
-        order = np.array([nearest, *[i for i in order if i != nearest]])
+        order = [nearest, *[i for i in order if i != nearest]]
+        cost_at = self._cost
         for _ in range(4):  # Newton on J(delta) from finite differences
             h = 1e-3
-            j0, jp, jm = self._cost(np.array([best, best + h, best - h]))
+            j0, jp, jm = cost_at(best), cost_at(best + h), cost_at(best - h)
             curvature = (jp - 2 * j0 + jm) / (h * h)
             if curvature <= 0.0:
                 break
             best -= (jp - jm) / (2 * h) / curvature
-        j0, jp, jm = self._cost(np.array([best, best + 1e-3, best - 1e-3]))
+        j0, jp, jm = cost_at(best), cost_at(best + 1e-3), cost_at(best - 1e-3)
         curvature = max(0.0, (jp - 2 * j0 + jm) / 1e-6) / w
         confidence = min(1.0, curvature / self.curvature_scale)
         if len(order) > 1:
-            second = float(cost[order[1]])
+            second = costs[order[1]]
             # a second minimum nearly as deep: the window does not tell the two apart
-            gap = (second - float(j0)) / w
+            gap = (second - j0) / w
             confidence *= min(1.0, max(0.0, gap / (0.5 * self.curvature_scale)))
         self.delta = (best + math.pi) % (2 * math.pi) - math.pi
         self.confidence = confidence
@@ -227,7 +262,10 @@ class HingeHeadingCorrector:
                 alpha = c / (c + m) if c + m > 0.0 else 0.0
                 if alpha > 0.0 or m > 0.0:
                     self.applied[spec.child] = alpha * delta
-            # R_z(applied) * q_person_child
-            out[spec.child] = quat.multiply(quat.yaw_quaternion(self.applied[spec.child]),
-                                            out[spec.child])
+            # R_z(applied) * q_person_child, R_z(a) = [cos(a/2), 0, 0, sin(a/2)]
+            half = 0.5 * self.applied[spec.child]
+            cz, sz = math.cos(half), math.sin(half)
+            w, x, y, z = (float(c) for c in out[spec.child])
+            out[spec.child] = np.array([cz * w - sz * z, cz * x - sz * y, cz * y + sz * x,
+                                        cz * z + sz * w])
         return out

@@ -35,13 +35,18 @@ BATCH_SIZE = 256
 class PipelineThread:
     """The processing thread. ``handle(name, message)`` runs for every message,
     ``after_batch(backlog)`` after every batch (``backlog``: messages are still queued),
-    ``wait_s()`` says how long to wait for a message at most (None: until one comes)."""
+    ``wait_s()`` says how long to wait for a message at most (None: until one comes).
+    ``idle()`` does one small slice of deferred work while no message is queued (called
+    again while it returns True and the queue stays empty), so no sample waits behind
+    more than one slice."""
 
     def __init__(self, *, handle: Callable[[str, Message], None],
                  after_batch: Callable[[bool], None],
-                 wait_s: Callable[[], float | None]) -> None:
+                 wait_s: Callable[[], float | None],
+                 idle: Callable[[], bool] | None = None) -> None:
         self._handle = handle
         self._after_batch = after_batch
+        self._idle = idle
         self._wait_s = wait_s
         self._queue: queue.SimpleQueue[tuple[str | None, Any]] = queue.SimpleQueue()
         self._calls: queue.SimpleQueue[tuple[Callable[[], Any], Any]] = queue.SimpleQueue()
@@ -91,6 +96,17 @@ class PipelineThread:
             future.cancel()
             raise PipelineBusy(
                 f"the pipeline did not answer within {timeout_s:g} s; try again") from None
+
+    def post(self, fn: Callable[[], Any]) -> None:
+        """Run ``fn`` on the processing thread before its next batch, without waiting for
+        it (its exception is logged). Runs directly when the thread is not running."""
+        if not self.running or threading.current_thread() is self._thread:
+            fn()
+            return
+        future: concurrent.futures.Future[Any] = concurrent.futures.Future()
+        future.add_done_callback(_log_failure)
+        self._calls.put((fn, future))
+        self._queue.put((None, None))  # wake the thread if it waits for samples
 
     # ------------------------------------------------------------------ time
 
@@ -142,6 +158,19 @@ class PipelineThread:
                 except Exception:
                     log.exception("%s: failed to process %s", name, type(item).__name__)
             self._after_batch(not self._queue.empty())
+            idle = self._idle
+            if idle is not None:
+                try:
+                    while self._queue.empty() and idle():
+                        pass
+                except Exception:
+                    log.exception("deferred work of the processing thread failed")
+
+
+def _log_failure(future: concurrent.futures.Future[Any]) -> None:
+    exc = future.exception()
+    if exc is not None:
+        log.error("a posted call failed", exc_info=exc)
 
 
 def _run_call(fn: Callable[[], Any], future: concurrent.futures.Future[Any]) -> None:

@@ -64,6 +64,9 @@ from ahrs_mocap.server.subject import RealSubject, Subject
 
 log = logging.getLogger(__name__)
 
+#: Filter outputs fed to the T-pose captures per idle slice (about 30 us each).
+IDLE_SLICE_OUTPUTS = 10
+
 T = TypeVar("T")
 
 #: Nominal sample rate the orientation filters are set up for when the nodes' is unknown
@@ -112,7 +115,7 @@ class Runtime:
         self.joint_names: list[str] = list(rest.joints)
         self.segment_names: list[str] = list(rest.segments)
         self.pipeline = PipelineThread(handle=self._handle, after_batch=self._after_batch,
-                                       wait_s=lambda: self.poses.due_in())
+                                       wait_s=lambda: self.poses.due_in(), idle=self._idle)
 
         self.nodes = NodeService(
             list(settings.nodes) or self._simulated_specs(), segment_names=self.segment_names,
@@ -125,7 +128,8 @@ class Runtime:
         self.heading_aids = HeadingAidsService(
             aid=settings.heading_aids,
             parents={name: s.parent for name, s in self.body.segments.items()},
-            adopt=self._adopt_background)
+            adopt=lambda node, adoption: self.pipeline.post(
+                lambda: self._adopt_background(node, adoption)))
         self.body_calibration = BodyCalibrationService(
             self.nodes, calibrations=self.calibrations, subject=self.subject,
             body=self.body, now=self.pipeline.now,
@@ -218,6 +222,7 @@ class Runtime:
         for rid in self.recordings.recover():
             log.warning("recording %s was interrupted; marked as such", rid)
         self.pipeline.start()
+        self.heading_aids.start()
         self.outputs.start()
         self.subject.start()
         self.nodes.start_links(self.receive)
@@ -234,6 +239,7 @@ class Runtime:
                 pass
         self.nodes.stop_links()
         self.subject.stop()
+        self.heading_aids.stop()
         self.pipeline.stop()
         self.outputs.stop()
         active = self.recordings.active
@@ -303,9 +309,14 @@ class Runtime:
         # Ack: the transport matches acknowledgements to the commands that wait for them
 
     def _after_batch(self, backlog: bool) -> None:
+        # the pose first: the watches below wait, no sample's pose does
+        self.poses.publish_if_due(backlog=backlog)
         self.body_calibration.heading.watch_forward_lean()
         self.body_calibration.check.watch()
-        self.poses.publish_if_due(backlog=backlog)
+
+    def _idle(self) -> bool:
+        """One slice of deferred work while no sample is queued (processing thread)."""
+        return self.body_calibration.feed.digest(max_outputs=IDLE_SLICE_OUTPUTS)
 
     # ------------------------------------------------------------------ reports
 

@@ -4,8 +4,10 @@ send them, and a counter of ``/ws/pose`` messages in a thread."""
 from __future__ import annotations
 
 import base64
+import faulthandler
 import os
 import socket
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -56,13 +58,26 @@ def raw_upgrade(port: int, path: str, headers: dict[str, str], *,
     return Handshake(status, body)
 
 
+#: Deadline of a websocket opening handshake, s. It takes 0.12 to 0.26 s on the 2-core
+#: machine at load 7 (a browser test and a busy core beside it); one busy-run failure at
+#: 10 s was a stall of the whole test process, so the deadline is generous, and a
+#: timeout prints every thread's stack to say where the process was.
+OPEN_TIMEOUT_S = 30.0
+
+
 def refused_status(url: str, **kwargs: object) -> int | None:
     """Open a websocket with ``websockets``; the HTTP status it was refused with, or None
     when it was accepted (then closed)."""
     try:
-        connection = websockets.sync.client.connect(url, open_timeout=10, **kwargs)
+        connection = websockets.sync.client.connect(url, open_timeout=OPEN_TIMEOUT_S,
+                                                    **kwargs)
     except websockets.exceptions.InvalidStatus as refused:
         return refused.response.status_code
+    except TimeoutError:
+        print(f"no handshake answer from {url} within {OPEN_TIMEOUT_S:g} s; threads:",
+              file=sys.stderr)
+        faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
+        raise
     connection.close()
     return None
 
@@ -84,7 +99,7 @@ class PoseCounter:
 
     def _run(self) -> None:
         try:
-            with websockets.sync.client.connect(self.url, open_timeout=10) as ws:
+            with websockets.sync.client.connect(self.url, open_timeout=OPEN_TIMEOUT_S) as ws:
                 while not self._stop.is_set():
                     try:
                         ws.recv(timeout=0.5)

@@ -135,3 +135,48 @@ def test_the_serve_switch_changes_the_live_pipeline(tmp_path, aids: str) -> None
     assert changes[0]["calibration"]["start"] == "gyro"
     # and never saved under the node's identity: the wizard stays the explicit way
     assert runtime.calibrations.load_magnetometer(runtime.nodes.node(ARM).key) is None
+
+
+def test_the_fits_run_on_their_own_thread_and_give_the_inline_result(tmp_path) -> None:
+    """With its worker started, the service fits off the processing thread: the same
+    adoption as inline (same sample, same fit), handed to ``adopt`` from the worker; the
+    samples still carrying the old calibration meanwhile do not undo it, a wizard's does."""
+    import threading
+
+    from ahrs_mocap.server.services.heading_aids import HeadingAidsService
+
+    rec, exact = _arm()
+    inline = _runtime(tmp_path, "magnetometer")
+    _feed_runtime(inline, rec)
+    assert inline.heading_aids.adoptions
+    expected = inline.heading_aids.adoptions[0][1]
+
+    runtime = _runtime(tmp_path, "constraints")  # its own service is not used
+    adopted: list[tuple[str, object, str]] = []
+    service = HeadingAidsService(
+        aid="magnetometer", parents={}, adopt=lambda node, adoption: adopted.append(
+            (node.spec.name, adoption, threading.current_thread().name)))
+    service.start()
+    try:
+        node = runtime.nodes.node(ARM)
+        base = time.monotonic()
+        samples = [Sample(host_time=base + float(rec.t[k]), gyr=rec.gyr[k], acc=rec.acc[k],
+                          mag=rec.mag[k]) for k in range(len(rec.t))]
+        for sample in samples:  # the adoption never reaches this node's pipeline
+            service.take_sample(node, sample, runtime.nodes.process(node, sample))
+        assert service.worker.drain(timeout_s=60.0)
+        assert len(adopted) >= 1 and adopted[0][0] == ARM
+        assert adopted[0][2] == "heading-aids"  # not the caller's thread
+        first = adopted[0][1]
+        assert first.kind == expected.kind
+        np.testing.assert_allclose(first.calibration.offset_b, expected.calibration.offset_b)
+        calibrator = service.calibrator(ARM)
+        assert calibrator.in_force is adopted[-1][1].calibration and calibrator.in_force_is_auto
+        # a calibration put in force by the wizard replaces the background one
+        node.pipeline.set_mag_calibration(exact)
+        service.take_sample(node, samples[-1], runtime.nodes.process(node, samples[-1]))
+        assert service.worker.drain(timeout_s=10.0)
+        assert calibrator.in_force is exact and not calibrator.in_force_is_auto
+    finally:
+        service.stop()
+    assert not service.worker.running

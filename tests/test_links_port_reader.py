@@ -41,6 +41,13 @@ class Pty:
 
 
 @pytest.fixture()
+def reader() -> Iterator[PortReader]:
+    made = PortReader()
+    yield made
+    made.close()  # no reader thread outlives its test
+
+
+@pytest.fixture()
 def ptys() -> Iterator[list[Pty]]:
     made = [Pty() for _ in range(8)]
     yield made
@@ -48,8 +55,7 @@ def ptys() -> Iterator[list[Pty]]:
         pty.close()
 
 
-def test_every_port_is_read_on_one_thread(ptys: list[Pty]) -> None:
-    reader = PortReader()
+def test_every_port_is_read_on_one_thread(ptys: list[Pty], reader: PortReader) -> None:
     regs = [reader.register(p.port, receive=p.receive, expects_data=lambda: True,
                             silence_timeout_s=5.0) for p in ptys]
     for round_ in range(20):
@@ -65,8 +71,7 @@ def test_every_port_is_read_on_one_thread(ptys: list[Pty]) -> None:
         reader.unregister(reg)
 
 
-def test_an_unregistered_port_is_no_longer_read(ptys: list[Pty]) -> None:
-    reader = PortReader()
+def test_an_unregistered_port_is_no_longer_read(ptys: list[Pty], reader: PortReader) -> None:
     first, second = ptys[0], ptys[1]
     reg_first = reader.register(first.port, receive=first.receive, expects_data=lambda: True,
                                 silence_timeout_s=5.0)
@@ -83,8 +88,7 @@ def test_an_unregistered_port_is_no_longer_read(ptys: list[Pty]) -> None:
     assert first.port.read(10) == b"def"  # still in the port, for whoever reads it next
 
 
-def test_a_vanished_device_fails_only_its_registration(ptys: list[Pty]) -> None:
-    reader = PortReader()
+def test_a_vanished_device_fails_only_its_registration(ptys: list[Pty], reader: PortReader) -> None:
     gone, other = ptys[0], ptys[1]
     reg_gone = reader.register(gone.port, receive=gone.receive, expects_data=lambda: True,
                                silence_timeout_s=5.0)
@@ -99,8 +103,8 @@ def test_a_vanished_device_fails_only_its_registration(ptys: list[Pty]) -> None:
     assert not reg_other.failed
 
 
-def test_silence_fails_a_port_only_while_data_is_expected(ptys: list[Pty]) -> None:
-    reader = PortReader()
+def test_silence_fails_a_port_only_while_data_is_expected(
+        ptys: list[Pty], reader: PortReader) -> None:
     streaming, idle = ptys[0], ptys[1]
     reg_streaming = reader.register(streaming.port, receive=streaming.receive,
                                     expects_data=lambda: True, silence_timeout_s=0.3)
@@ -114,8 +118,8 @@ def test_silence_fails_a_port_only_while_data_is_expected(ptys: list[Pty]) -> No
     assert not reg_idle.failed
 
 
-def test_a_failing_callback_fails_its_port_and_the_others_carry_on(ptys: list[Pty]) -> None:
-    reader = PortReader()
+def test_a_failing_callback_fails_its_port_and_the_others_carry_on(
+        ptys: list[Pty], reader: PortReader) -> None:
     bad, good = ptys[0], ptys[1]
 
     def explode(data: bytes, now: float) -> None:
@@ -129,3 +133,27 @@ def test_a_failing_callback_fails_its_port_and_the_others_carry_on(ptys: list[Pt
     assert reg_bad.wait(5.0) and isinstance(reg_bad.error, ValueError)
     os.write(good.master, b"fine")
     assert wait_for(lambda: good.received == b"fine")
+
+
+def test_close_stops_the_thread_and_a_new_registration_starts_another(ptys: list[Pty]) -> None:
+    reader = PortReader(name="port-reader-close-test")
+
+    def running() -> list[threading.Thread]:
+        return [t for t in threading.enumerate() if t.name == "port-reader-close-test"]
+
+    first = ptys[0]
+    reg = reader.register(first.port, receive=first.receive, expects_data=lambda: True,
+                          silence_timeout_s=5.0)
+    assert len(running()) == 1
+    reader.close()
+    assert running() == [] and reg.failed and reg.error is None  # dropped, no fault
+    os.write(first.master, b"after close")
+    time.sleep(0.1)
+    assert first.received == b""  # a closed reader reads nothing
+    again = reader.register(first.port, receive=first.receive, expects_data=lambda: True,
+                            silence_timeout_s=5.0)
+    assert wait_for(lambda: first.received == b"after close")
+    assert len(running()) == 1
+    reader.unregister(again)
+    reader.close()
+    assert running() == []

@@ -103,6 +103,7 @@ class PortReader:
         self._requests: queue.SimpleQueue[tuple[str, Registration, threading.Event]] = (
             queue.SimpleQueue())
         self._registered: dict[int, Registration] = {}
+        self._closing = False
 
     # ------------------------------------------------------------------ callers' side
 
@@ -121,6 +122,34 @@ class PortReader:
             self._drop(registration, None)
             return
         self._request("remove", registration)
+
+    def close(self, *, timeout_s: float = 5.0) -> None:
+        """Stop the reader thread (its registrations are dropped without an error) and
+        release its selector and wake-up pipe. The process's shared reader is never
+        closed; a reader made for one job (a test, a tool) is. A later registration
+        starts a new thread."""
+        with self._lock:
+            thread = self._thread
+            if thread is None:
+                return
+            self._closing = True
+            with contextlib.suppress(OSError):
+                os.write(self._wake_w, b"x")
+        thread.join(timeout_s)
+        with self._lock:
+            if thread.is_alive():
+                raise RuntimeError(f"the port reader did not stop within {timeout_s:g} s")
+            for registration in list(self._registered.values()):
+                registration._done.set()
+            self._registered.clear()
+            if self._selector is not None:
+                self._selector.close()
+            for fd in (self._wake_r, self._wake_w):
+                with contextlib.suppress(OSError):
+                    os.close(fd)
+            self._thread, self._selector = None, None
+            self._wake_r = self._wake_w = -1
+            self._closing = False
 
     def _request(self, what: str, registration: Registration) -> None:
         self._ensure_running()
@@ -151,7 +180,7 @@ class PortReader:
         selector = self._selector
         assert selector is not None
         next_silence_check = time.monotonic() + POLL_INTERVAL_S
-        while True:
+        while not self._closing:
             try:
                 for key, _ in selector.select(POLL_INTERVAL_S):
                     registration = key.data

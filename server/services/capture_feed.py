@@ -8,6 +8,7 @@ angular rates rad/s (sensor frame).
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Mapping
 from typing import Any
@@ -19,6 +20,10 @@ LEAN_WINDOW_S = 0.5
 #: Filter outputs kept for the captures until they are asked, s (longer than a capture's
 #: own history, fusion.tpose.StillnessSettings.history_s).
 CAPTURE_FEED_S = 4.0
+#: The captures are fed ahead, in the processing thread's idle moments
+#: (:meth:`CaptureFeed.digest`), while they were asked within this long, s: a watch that
+#: asks every 0.2 s then finds them fed instead of feeding 0.2 s of outputs at once.
+ASKED_RECENTLY_S = 1.0
 
 
 class CaptureFeed:
@@ -39,6 +44,7 @@ class CaptureFeed:
         ) if trunk else None
         #: (node, host time, q_earth_sensor, gyr) of the last CAPTURE_FEED_S
         self._feed: deque[tuple[str, float, np.ndarray, Any]] = deque()
+        self._asked_at = -math.inf  # host time of the newest output when last asked
 
     @property
     def has_tpose(self) -> bool:
@@ -63,14 +69,31 @@ class CaptureFeed:
         were last asked (the same samples in the same order as feeding each one at once:
         a capture keeps only its last ``history_s``; CAPTURE_FEED_S is longer)."""
         feed = self._feed
+        if feed:
+            self._asked_at = feed[-1][1]
+        self._feed_captures(len(feed))
+        return self._tpose, self._lean
+
+    def digest(self, *, max_outputs: int) -> bool:
+        """Feed up to ``max_outputs`` kept outputs to the captures ahead of the next ask
+        (processing thread, when no sample waits), while they were asked within
+        ASKED_RECENTLY_S; True when more are left to feed. The captures end up exactly
+        as :meth:`captures` would leave them."""
+        feed = self._feed
+        if not feed or feed[-1][1] - self._asked_at > ASKED_RECENTLY_S:
+            return False
+        self._feed_captures(min(max_outputs, len(feed)))
+        return bool(feed)
+
+    def _feed_captures(self, count: int) -> None:
+        feed = self._feed
         tpose, lean = self._tpose, self._lean
-        while feed:
+        for _ in range(count):
             name, taken_at, q, gyr = feed.popleft()
             if tpose is not None:
                 tpose.feed(name, taken_at, q, gyr)
             if lean is not None:
                 lean.feed(name, taken_at, q, gyr)
-        return tpose, lean
 
     def forget(self) -> None:
         """Drop every sample held (the captures and the feed): a capture now refuses as

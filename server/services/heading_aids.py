@@ -16,6 +16,13 @@ correction of the pose.
 
 Each node's raw field of the last RAW_WINDOW_S is kept for the captures (their still
 moments). Units: uT, m/s^2, rad/s, host s.
+
+Threads: the processing thread hands each sample to the background calibrators through
+a :class:`~server.services.worker_thread.WorkerThread` (``heading-aids``): their cost (a
+few tens of microseconds a sample, a fit of milliseconds to tens of milliseconds every
+100 banked samples) never delays a pose. An adoption comes back to the processing thread
+through ``adopt`` (the runtime posts it to the pipeline). Until :meth:`start` the work is
+done inline, on the caller's thread.
 """
 
 from __future__ import annotations
@@ -41,6 +48,7 @@ from ahrs_mocap.fusion.hinge_heading import (
 from ahrs_mocap.server.links.sample import Sample
 from ahrs_mocap.server.node_pipeline import NodeOutput
 from ahrs_mocap.server.services.nodes import NodeState
+from ahrs_mocap.server.services.worker_thread import WorkerThread
 
 log = logging.getLogger(__name__)
 
@@ -52,7 +60,8 @@ class HeadingAidsService:
     """Heading aids ``aid`` (one of :data:`fusion.hinge_heading.HEADING_AIDS`) for a body
     whose segments have the parents ``parents``. ``adopt(node, adoption)`` puts a
     background fit in force (wired to the magnetometer service and the body
-    calibration by the runtime)."""
+    calibration by the runtime, on the processing thread); it is called from the
+    worker thread once :meth:`start` ran."""
 
     def __init__(self, *, aid: str, parents: dict[str, str | None],
                  adopt: Callable[[NodeState, Adoption], None]) -> None:
@@ -72,6 +81,19 @@ class HeadingAidsService:
         self._corrected_at: float | None = None
         #: every background fit put in force: (node, adoption)
         self.adoptions: list[tuple[str, Adoption]] = []
+        self.worker = WorkerThread(name="heading-aids")
+        #: node -> (the calibrations in force before its adoption, the adopted one):
+        #: samples still carry one of the first until the adoption reaches the pipeline
+        self._adopting: dict[str, tuple[tuple[Any, ...], Any]] = {}
+
+    def start(self) -> None:
+        """Run the background fits on their own thread from now on."""
+        if self.background:
+            self.worker.start()
+
+    def stop(self) -> None:
+        """Finish the queued samples' fits, then end the thread."""
+        self.worker.stop()
 
     def calibrator(self, name: str) -> BackgroundMagCalibrator:
         """The node's background calibrator (made at its first sample)."""
@@ -95,16 +117,34 @@ class HeadingAidsService:
             ring.popleft()
         if not self.background:
             return
+        self.worker.submit(self._feed_background, node, out.taken_at, raw, sample.acc,
+                           sample.gyr, out.q_earth_sensor, node.pipeline.mag_calibration)
+
+    def _feed_background(self, node: NodeState, taken_at: float, raw: np.ndarray,
+                         acc: Any, gyr: Any, q_earth_sensor: np.ndarray,
+                         in_force: Any) -> None:
+        """One sample into the node's background calibrator (worker thread); ``in_force``
+        the calibration the pipeline applied to it."""
+        name = node.spec.name
         calibrator = self.calibrator(name)
-        in_force = node.pipeline.mag_calibration
+        adopting = self._adopting.get(name)
+        if adopting is not None:
+            superseded, adopted = adopting
+            if in_force is adopted:
+                del self._adopting[name]  # the pipeline applies it now
+            elif any(in_force is old for old in superseded):
+                in_force = calibrator.in_force  # the adoption is on its way: not replaced
         if in_force is not calibrator.in_force:
             # the wizard or a stored calibration replaced it: that one is now in force
-            calibrator.in_force = in_force  # type: ignore[assignment]
+            self._adopting.pop(name, None)
+            calibrator.in_force = in_force
             calibrator.in_force_is_auto = False
-        adoption = calibrator.feed(out.taken_at, raw, sample.acc, sample.gyr,
-                                   q_earth_sensor=out.q_earth_sensor)
+        before = calibrator.in_force
+        adoption = calibrator.feed(taken_at, raw, acc, gyr, q_earth_sensor=q_earth_sensor)
         if adoption is None:
             return
+        superseded = () if adopting is None else adopting[0]
+        self._adopting[name] = ((*superseded, before), adoption.calibration)
         self.adoptions.append((name, adoption))
         log.info("background magnetometer fit of %s: %s", name, adoption.summary())
         self._adopt(node, adoption)
