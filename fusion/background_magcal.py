@@ -310,14 +310,25 @@ class BackgroundMagCalibrator:
         background fit was put in force by it. ``q_earth_sensor`` (4,): the filter's
         orientation, whose tilt gives the up direction of every sample for the
         gyroscope-aided fit (None: only the quiet samples' up)."""
-        q_gyro = None if gyr is None else self._integrator.update(float(t), gyr).copy()
+        q_gyro = None if gyr is None else self._integrator.update(float(t), gyr)
         u = np.asarray(mag, dtype=np.float64)
-        if u.shape != (3,) or not np.all(np.isfinite(u)):
+        if u.shape != (3,):
             return None
-        turned = (q_gyro is not None and self._last_q is not None and
-                  float(quat.angle_between(self._last_q, q_gyro)) >=
-                  math.radians(self.settings.min_spacing_deg))
-        if self._last is not None and not turned and float(np.linalg.norm(u - self._last)) < \
+        ux, uy, uz = float(u[0]), float(u[1]), float(u[2])
+        if not math.isfinite(ux + uy + uz):
+            return None
+        # the spacing test on floats (it runs for every sample; numpy's per-call cost on
+        # 3- and 4-vectors is many times the arithmetic): kept when the gyroscope turned
+        # by min_spacing_deg, angle = 2 acos(|p . q|), or the field moved min_spacing_ut
+        last, last_q = self._last, self._last_q
+        turned = False
+        if q_gyro is not None and last_q is not None:
+            dot = abs(float(last_q[0] * q_gyro[0] + last_q[1] * q_gyro[1]
+                            + last_q[2] * q_gyro[2] + last_q[3] * q_gyro[3]))
+            turned = 2.0 * math.acos(min(dot, 1.0)) >= math.radians(
+                self.settings.min_spacing_deg)
+        if last is not None and not turned and math.sqrt(
+                (ux - last[0]) ** 2 + (uy - last[1]) ** 2 + (uz - last[2]) ** 2) < \
                 self.settings.min_spacing_ut:
             return None
         self._last = u.copy()

@@ -44,6 +44,8 @@ class CaseSettings:
     #: Another work tree whose server runs instead of this one's (``--compare-with``);
     #: the simulator and the clients stay this tree's.
     server_tree: Path | None = None
+    #: More ``mocap serve`` options (``--serve-args``; this tree's server only).
+    serve_args: tuple[str, ...] = ()
 
     @property
     def label(self) -> str:
@@ -136,6 +138,7 @@ def start_server(settings: CaseSettings, work: Path, paths: dict[str, str],
     for name, path in paths.items():
         cmd += ["--node", f"{name}={path}"]
     cmd += extra or []
+    cmd += list(settings.serve_args)
     env = None
     if settings.server_tree is not None:
         env = {**os.environ, "PYTHONPATH": str(tree_overlay(settings.server_tree, work))}

@@ -30,6 +30,7 @@ import argparse
 import json
 import os
 import platform
+import shlex
 import sys
 import tempfile
 import time
@@ -81,6 +82,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--outputs", action="store_true",
                         help="run the server with both live outputs on (--lsl and --vmc), "
                              "read by an LSL inlet and a UDP socket in this process")
+    parser.add_argument("--serve-args", default="", metavar="'ARGS'",
+                        help="more options for this tree's mocap serve (not the "
+                             "--compare-with tree's), e.g. '--heading-aids constraints': "
+                             "what a feature costs, side by side")
     parser.add_argument("--presets", default=None, metavar="A,B",
                         help="filter presets to time (default: every registered one)")
     parser.add_argument("--data", type=Path, default=None, metavar="DIR",
@@ -184,7 +189,9 @@ def _case_settings(nodes: int, rate: int, duration: float, args: argparse.Namesp
     return CaseSettings(nodes=nodes, rate_hz=rate, duration_s=duration,
                         warmup_s=1.0 if args.quick else 3.0, record=args.record,
                         profile_dir=args.py_spy, outputs=args.outputs,
-                        stage_trace=bool(args.profile) and tree is None, server_tree=tree)
+                        stage_trace=bool(args.profile) and tree is None, server_tree=tree,
+                        serve_args=() if tree is not None else tuple(
+                            shlex.split(args.serve_args)))
 
 
 def _run_case(nodes: int, rate: int, duration: float, args: argparse.Namespace,
