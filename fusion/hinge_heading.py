@@ -56,6 +56,9 @@ _Z = np.array([0.0, 0.0, 1.0])
 _GRID = np.linspace(-math.pi, math.pi, 144, endpoint=False)
 _GRID_C, _GRID_S = np.cos(_GRID), np.sin(_GRID)
 _GRID_CC, _GRID_CS, _GRID_SS = _GRID_C * _GRID_C, _GRID_C * _GRID_S, _GRID_S * _GRID_S
+#: Each grid point's neighbours on the circle (np.roll by one, without its cost).
+_GRID_PREV = np.roll(np.arange(len(_GRID)), 1)
+_GRID_NEXT = np.roll(np.arange(len(_GRID)), -1)
 
 
 def _rotated(q: ArrayLike, v: tuple[float, float, float]) -> tuple[float, float, float]:
@@ -186,7 +189,7 @@ class HingeHeadingEstimator:
         grid = _GRID
         cost = self._grid_cost()
         # local minima on the circular grid
-        minima = np.nonzero((cost <= np.roll(cost, 1)) & (cost <= np.roll(cost, -1)))[0]
+        minima = np.flatnonzero((cost <= cost[_GRID_PREV]) & (cost <= cost[_GRID_NEXT]))
         order = minima[np.argsort(cost[minima])].tolist()
         costs = cost.tolist()
         # minima about as deep as the best are told apart by continuity: the one

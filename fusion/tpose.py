@@ -30,6 +30,7 @@ left of the heading.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
@@ -143,23 +144,33 @@ class TposeCapture:
         history = self._history.get(node)
         if history is None:
             return
-        q = quat.as_quaternion(q_earth_sensor, name="q_earth_sensor")
+        # on floats: this runs for every output of every worn node, and numpy's per-call
+        # cost on 4-vectors is many times the arithmetic
+        q = np.asarray(q_earth_sensor, dtype=np.float64)
         if q.shape != (4,):
             raise ValueError(f"q_earth_sensor must have shape (4,), got {q.shape}")
-        q = quat.normalize(q)
+        w, x, y, z = (float(c) for c in q)
+        norm = math.sqrt(w * w + x * x + y * y + z * z)
+        if not math.isfinite(norm) or norm == 0.0:
+            raise ValueError("cannot normalise a zero or non-finite quaternion")
         t = float(host_time)
         if history.times and t < history.times[-1]:
             history.times.clear()
             history.quats.clear()
             history.rates.clear()
         if history.quats:
-            q = quat.align_sign(q, history.quats[-1])
+            # the sign nearer the previous output (q and -q are the same rotation)
+            pw, px, py, pz = history.quats[-1]
+            if pw * w + px * x + py * y + pz * z < 0.0:
+                norm = -norm
+        q = np.array([w / norm, x / norm, y / norm, z / norm])
         rate = None
         if gyr is not None:
-            g = quat.as_vector(gyr, name="gyr")
+            g = np.asarray(gyr, dtype=np.float64)
             if g.shape != (3,):
                 raise ValueError(f"gyr must have shape (3,), got {g.shape}")
-            rate = float(np.linalg.norm(g))
+            gx, gy, gz = (float(c) for c in g)
+            rate = math.sqrt(gx * gx + gy * gy + gz * gz)
         history.times.append(t)
         history.quats.append(q)
         history.rates.append(rate)

@@ -54,6 +54,8 @@ log = logging.getLogger(__name__)
 
 #: Raw field kept per node for the captures' still moments, s.
 RAW_WINDOW_S = 0.5
+#: How often a segment's magnetometer trust (for the hinge correction) is computed, s.
+TRUST_REFRESH_S = 0.1
 
 
 class HeadingAidsService:
@@ -79,6 +81,11 @@ class HeadingAidsService:
             hinges_of(parents), aid="auto" if aid == "auto" else "constraints"
         ) if self.constraints else None
         self._corrected_at: float | None = None
+        #: the segments of the hinges (parents and children): the ones trust is asked for
+        self._hinge_segments = sorted({segment for spec in (
+            self._corrector.hinges if self._corrector is not None else [])
+            for segment in (spec.parent, spec.child)})
+        self._trust_cache: dict[str, tuple[float, float]] = {}  # segment -> (time, trust)
         #: every background fit put in force: (node, adoption)
         self.adoptions: list[tuple[str, Adoption]] = []
         self.worker = WorkerThread(name="heading-aids")
@@ -167,8 +174,19 @@ class HeadingAidsService:
             return q_person_segment
         dt = 0.0 if self._corrected_at is None else max(now - self._corrected_at, 0.0)
         self._corrected_at = now
-        trust = {segment: trust_of(segment) for segment in q_person_segment}
+        trust = {segment: self._trust(segment, now, trust_of)
+                 for segment in self._hinge_segments if segment in q_person_segment}
         return corrector.correct(q_person_segment, dt, trust)
+
+    def _trust(self, segment: str, now: float, trust_of: Callable[[str], float]) -> float:
+        """The segment's magnetometer trust, computed again every TRUST_REFRESH_S (it
+        follows the raw field averaged over RAW_WINDOW_S: nothing faster to follow)."""
+        cached = self._trust_cache.get(segment)
+        if cached is not None and 0.0 <= now - cached[0] < TRUST_REFRESH_S:
+            return cached[1]
+        value = trust_of(segment)
+        self._trust_cache[segment] = (now, value)
+        return value
 
 
 def node_trust(node: NodeState, raw: Any) -> float:
