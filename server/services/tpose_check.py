@@ -26,6 +26,9 @@ log = logging.getLogger(__name__)
 
 #: How often the held lean is looked for, s.
 LEAN_POLL_S = 0.2
+#: How often the legs (while checking) and the knees (once accepted) are looked at, s:
+#: a leg turning the 15 deg that refuse a capture, or a first knee bend, takes longer.
+WATCH_POLL_S = 0.02
 
 
 @dataclass(frozen=True, slots=True)
@@ -51,6 +54,7 @@ class TposeCheckWatch:
         #: The calibration in force before the checked capture (back if it is refused).
         self._previous: NetworkCalibration | None = None
         self._lean_tried_at = 0.0
+        self._watched_at = -WATCH_POLL_S
 
     def start(self, captured: NetworkCalibration, previous: NetworkCalibration | None,
               now: float) -> None:
@@ -62,6 +66,7 @@ class TposeCheckWatch:
         self._created = captured.created
         self._previous = previous
         self._lean_tried_at = 0.0
+        self._watched_at = -WATCH_POLL_S
 
     def forget(self) -> None:
         """No capture to check any more (the calibration was cleared)."""
@@ -76,13 +81,17 @@ class TposeCheckWatch:
                              knees_checked=list(check.knees_checked))
 
     def watch(self) -> None:
-        """One step of the check (processing thread, after every batch)."""
+        """One step of the check (processing thread, after every batch; it looks at most
+        every WATCH_POLL_S of the pipeline's time)."""
         check = self._check
         body = self._body
         if check is None or check.state not in (CHECKING, "accepted"):
             return
-        was = check.state
         now = body.now()
+        if 0.0 <= now - self._watched_at < WATCH_POLL_S:
+            return
+        self._watched_at = now
+        was = check.state
         if check.state == CHECKING:
             check.observe_legs(now, body.nodes.newest_orientations())
             calibration = body.calibration
