@@ -162,8 +162,11 @@ def test_the_fits_run_on_their_own_thread_and_give_the_inline_result(tmp_path) -
         base = time.monotonic()
         samples = [Sample(host_time=base + float(rec.t[k]), gyr=rec.gyr[k], acc=rec.acc[k],
                           mag=rec.mag[k]) for k in range(len(rec.t))]
-        for sample in samples:  # the adoption never reaches this node's pipeline
+        for k, sample in enumerate(samples):  # the adoption never reaches this pipeline
             service.take_sample(node, sample, runtime.nodes.process(node, sample))
+            if k % 5 == 4:
+                service.flush()  # the runtime flushes after each batch
+        service.flush()
         assert service.worker.drain(timeout_s=60.0)
         assert len(adopted) >= 1 and adopted[0][0] == ARM
         assert adopted[0][2] == "heading-aids"  # not the caller's thread
@@ -175,6 +178,8 @@ def test_the_fits_run_on_their_own_thread_and_give_the_inline_result(tmp_path) -
         # a calibration put in force by the wizard replaces the background one
         node.pipeline.set_mag_calibration(exact)
         service.take_sample(node, samples[-1], runtime.nodes.process(node, samples[-1]))
+        assert service.calibrator(ARM).in_force is not exact  # not handed over yet
+        service.flush()
         assert service.worker.drain(timeout_s=10.0)
         assert calibrator.in_force is exact and not calibrator.in_force_is_auto
     finally:

@@ -17,8 +17,9 @@ correction of the pose.
 Each node's raw field of the last RAW_WINDOW_S is kept for the captures (their still
 moments). Units: uT, m/s^2, rad/s, host s.
 
-Threads: the processing thread hands each sample to the background calibrators through
-a :class:`~server.services.worker_thread.WorkerThread` (``heading-aids``): their cost (a
+Threads: the processing thread hands the samples of each batch (:meth:`flush`) to the
+background calibrators through a :class:`~server.services.worker_thread.WorkerThread`
+(``heading-aids``): their cost (a
 few tens of microseconds a sample, a fit of milliseconds to tens of milliseconds every
 100 banked samples) never delays a pose. An adoption comes back to the processing thread
 through ``adopt`` (the runtime posts it to the pipeline). Until :meth:`start` the work is
@@ -89,6 +90,7 @@ class HeadingAidsService:
         #: every background fit put in force: (node, adoption)
         self.adoptions: list[tuple[str, Adoption]] = []
         self.worker = WorkerThread(name="heading-aids")
+        self._batch: list[tuple[Any, ...]] = []  # samples for the worker's next job
         #: node -> (the calibrations in force before its adoption, the adopted one):
         #: samples still carry one of the first until the adoption reaches the pipeline
         self._adopting: dict[str, tuple[tuple[Any, ...], Any]] = {}
@@ -100,6 +102,7 @@ class HeadingAidsService:
 
     def stop(self) -> None:
         """Finish the queued samples' fits, then end the thread."""
+        self.flush()
         self.worker.stop()
 
     def calibrator(self, name: str) -> BackgroundMagCalibrator:
@@ -124,8 +127,24 @@ class HeadingAidsService:
             ring.popleft()
         if not self.background:
             return
-        self.worker.submit(self._feed_background, node, out.taken_at, raw, sample.acc,
-                           sample.gyr, out.q_earth_sensor, node.pipeline.mag_calibration)
+        job = (node, out.taken_at, raw, sample.acc, sample.gyr, out.q_earth_sensor,
+               node.pipeline.mag_calibration)
+        if not self.worker.running:
+            self._feed_background(*job)
+            return
+        self._batch.append(job)
+
+    def flush(self) -> None:
+        """Hand the samples taken since the last flush to the worker in one job
+        (processing thread, after each batch: one wake-up of the worker per batch, not
+        per sample)."""
+        if self._batch:
+            batch, self._batch = self._batch, []
+            self.worker.submit(self._feed_batch, batch)
+
+    def _feed_batch(self, batch: list[tuple[Any, ...]]) -> None:
+        for job in batch:
+            self._feed_background(*job)
 
     def _feed_background(self, node: NodeState, taken_at: float, raw: np.ndarray,
                          acc: Any, gyr: Any, q_earth_sensor: np.ndarray,
