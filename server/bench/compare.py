@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from ahrs_mocap.server.bench.end_to_end import percentiles_ms
+
 Say = Callable[[str], None]
 #: ``_run_case(nodes, rate, duration, args, say, tree=..., keep=...)`` of speed.py.
 RunCase = Callable[..., dict[str, Any]]
@@ -53,16 +55,6 @@ def commit_of(tree: Path | None) -> str:
     return head + ("+changes" if dirty else "")
 
 
-def _ms(values_ns: np.ndarray) -> dict[str, float]:
-    if len(values_ns) == 0:
-        return {}
-    ms = values_ns / 1e6
-    p50, p95, p99 = np.percentile(ms, [50, 95, 99])
-    return {"p50": round(float(p50), 2), "p95": round(float(p95), 2),
-            "p99": round(float(p99), 2), "max": round(float(ms.max()), 2),
-            "mean": round(float(ms.mean()), 2)}
-
-
 def pool(results: list[Any], *, tree: str, commit: str) -> PooledSide:
     """Pool the :class:`~server.bench.end_to_end.CaseResult` runs of one side."""
     matched = [r.matched_ns for r in results]
@@ -70,8 +62,8 @@ def pool(results: list[Any], *, tree: str, commit: str) -> PooledSide:
     return PooledSide(
         tree=tree, commit=commit, runs=len(results),
         frames=int(sum(len(m) for m in matched)),
-        latency_ms=_ms(np.concatenate(matched) if matched else np.zeros(0)),
-        display_latency_ms=_ms(np.concatenate(display) if display else np.zeros(0)),
+        latency_ms=percentiles_ms(np.concatenate(matched) if matched else np.zeros(0)),
+        display_latency_ms=percentiles_ms(np.concatenate(display) if display else np.zeros(0)),
         frames_lost=sum(r.frames_lost_server for r in results),
         frames_unmatched=sum(r.frames_unmatched for r in results),
         server_cpu_percent=round(float(np.mean([r.server["cpu_percent"] for r in results]))

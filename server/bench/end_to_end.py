@@ -135,7 +135,8 @@ def _cpu_s(stats: ProcessStats) -> float:
     return stats.cpu_percent / 100.0 * stats.wall_s
 
 
-def _percentiles_ms(values_ns: np.ndarray) -> dict[str, float]:
+def percentiles_ms(values_ns: np.ndarray) -> dict[str, float]:
+    """p50 / p95 / p99 / max / mean in ms of latencies in ns (empty: no figures)."""
     if len(values_ns) == 0:
         return {}
     ms = values_ns / 1e6
@@ -319,7 +320,7 @@ def _analyse(settings: CaseSettings, names: list[str], work: Path, log: PoseLog,
     in_window = (records["write_ns"] >= window[0]) & (records["write_ns"] <= window[1])
     lag = (records["write_ns"][in_window] - records["due_ns"][in_window]).astype(np.int64)
     window_s = (window[1] - window[0]) / 1e9
-    lag_ms = _percentiles_ms(lag)
+    lag_ms = percentiles_ms(lag)
     processed = _node_totals(nodes_after, "samples") - _node_totals(nodes_before, "samples")
     written = int(in_window.sum())
     result = CaseResult(
@@ -340,7 +341,7 @@ def _analyse(settings: CaseSettings, names: list[str], work: Path, log: PoseLog,
         server_cpu_us_per_sample=round(_cpu_s(stats["server"]) * 1e6 / max(processed, 1), 1),
         simulator_cpu_us_per_frame=round(_cpu_s(stats["simulator"]) * 1e6 / max(written, 1),
                                          1),
-        latency_ms=_percentiles_ms(matched),
+        latency_ms=percentiles_ms(matched),
         simulator_lag_ms={k: lag_ms[k] for k in ("p50", "p99", "max") if k in lag_ms},
         poses_per_s=round(poses / window_s, 1),
         pose_message_bytes=round(pose_bytes / poses, 0) if poses else 0.0,
@@ -363,7 +364,7 @@ def _add_display(result: CaseResult, *, records_names: tuple[Path, list[str]], l
         return
     latency = np.concatenate([m.latency_ns[m.included] for m in matches])
     result.display_ns = latency.astype(np.int64)
-    result.display_latency_ms = _percentiles_ms(latency)
+    result.display_latency_ms = percentiles_ms(latency)
     result.display_poses_per_s = round(poses / ((window[1] - window[0]) / 1e9), 1)
 
 
