@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ahrs_mocap.fusion import pose_plan as fq  # the same formulas on plain floats
 from ahrs_mocap.fusion import quaternion as quat
 from ahrs_mocap.fusion.magcal import MagCalibration, MagCalibrationError
 from ahrs_mocap.fusion.sphere_coverage import coverage_of_directions
@@ -65,11 +66,12 @@ class GyroIntegrator:
     """Integrates a node's gyroscope into ``q_ref_sensor`` (the reference frame is the
     sensor frame at the first sample): ``q <- q * exp(omega dt / 2)``.
 
-    One sample at a time on Python floats: numpy's per-call overhead on 4-vectors is
-    ten times the arithmetic, and this runs for every sample of every node."""
+    One sample at a time on Python floats (:mod:`fusion.pose_plan`'s algebra): numpy's
+    per-call overhead on 4-vectors is ten times the arithmetic, and this runs for every
+    sample of every node."""
 
     def __init__(self) -> None:
-        self._q = (1.0, 0.0, 0.0, 0.0)
+        self._q: fq.Quaternion = fq.IDENTITY
         self._t: float | None = None
 
     @property
@@ -89,15 +91,8 @@ class GyroIntegrator:
                 rx, ry, rz = wx * dt, wy * dt, wz * dt
                 angle = math.sqrt(rx * rx + ry * ry + rz * rz)
                 k = 0.5 - angle * angle / 48.0 if angle < 1e-8 else math.sin(0.5 * angle) / angle
-                ew, ex, ey, ez = math.cos(0.5 * angle), k * rx, k * ry, k * rz
-                qw, qx, qy, qz = self._q
-                # Hamilton product q * e, then normalised
-                nw = qw * ew - qx * ex - qy * ey - qz * ez
-                nx = qw * ex + qx * ew + qy * ez - qz * ey
-                ny = qw * ey - qx * ez + qy * ew + qz * ex
-                nz = qw * ez + qx * ey - qy * ex + qz * ew
-                norm = math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
-                self._q = (nw / norm, nx / norm, ny / norm, nz / norm)
+                exp_r = (math.cos(0.5 * angle), k * rx, k * ry, k * rz)
+                self._q = fq.normalize(fq.multiply(self._q, exp_r))
         self._t = t
         return np.array(self._q)
 

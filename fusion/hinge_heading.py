@@ -45,6 +45,8 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike
 
+from ahrs_mocap.fusion import pose_plan as fq  # the same formulas on plain floats
+
 HingeKind = Literal["one_axis", "two_axis"]
 HeadingAid = Literal["auto", "magnetometer", "constraints"]
 HEADING_AIDS: tuple[str, ...] = ("auto", "magnetometer", "constraints")
@@ -61,17 +63,6 @@ _GRID_PREV = np.roll(np.arange(len(_GRID)), 1)
 _GRID_NEXT = np.roll(np.arange(len(_GRID)), -1)
 
 
-def _rotated(q: ArrayLike, v: tuple[float, float, float]) -> tuple[float, float, float]:
-    """``q * [0, v] * conj(q)`` on floats (one pose at a time: numpy's per-call cost on
-    3-vectors is many times the arithmetic)."""
-    w, x, y, z = (float(c) for c in q)  # type: ignore[union-attr]
-    vx, vy, vz = v
-    # t = 2 (u x v), v' = v + w t + u x t  (u = [x, y, z])
-    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
-    return (vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz),
-            vz + w * tz + (x * ty - y * tx))
-
-
 @dataclass(frozen=True, slots=True)
 class HingeSpec:
     """A constrained joint: ``child`` segment on ``parent``; ``parent_axis`` (3,) in the
@@ -84,16 +75,6 @@ class HingeSpec:
     parent_axis: np.ndarray
     child_axis: np.ndarray
     k: float
-
-    @property
-    def parent_axis_tuple(self) -> tuple[float, float, float]:
-        x, y, z = (float(c) for c in self.parent_axis)
-        return x, y, z
-
-    @property
-    def child_axis_tuple(self) -> tuple[float, float, float]:
-        x, y, z = (float(c) for c in self.child_axis)
-        return x, y, z
 
 
 #: Joints treated as hinges, keyed by the child segment without its side prefix.
@@ -143,11 +124,20 @@ class HingeHeadingEstimator:
     confidence: float = 0.0
     #: [weight, A, B, Saa, Sab, Sbb, Sae, Sbe, See]
     _s: list[float] = field(default_factory=lambda: [0.0] * 9)
+    #: the spec's parent and child axes as floats (the update works on plain floats,
+    #: fusion.pose_plan: numpy's per-call cost on 3-vectors is many times the arithmetic)
+    _axes: tuple[fq.Vector, fq.Vector] = field(init=False)
+
+    def __post_init__(self) -> None:
+        px, py, pz = (float(c) for c in self.spec.parent_axis)
+        cx, cy, cz = (float(c) for c in self.spec.child_axis)
+        self._axes = ((px, py, pz), (cx, cy, cz))
 
     def update(self, q_parent: ArrayLike, q_child: ArrayLike, dt: float) -> tuple[float, float]:
         spec = self.spec
-        u = _rotated(q_parent, spec.parent_axis_tuple)
-        v = _rotated(q_child, spec.child_axis_tuple)
+        parent_axis, child_axis = self._axes
+        u = fq.rotate(fq.as_floats(q_parent, name="q_parent"), parent_axis)
+        v = fq.rotate(fq.as_floats(q_child, name="q_child"), child_axis)
         a = u[0] * v[0] + u[1] * v[1]
         b = u[1] * v[0] - u[0] * v[1]
         e = u[2] * v[2] - spec.k
@@ -267,8 +257,7 @@ class HingeHeadingCorrector:
                     self.applied[spec.child] = alpha * delta
             # R_z(applied) * q_person_child, R_z(a) = [cos(a/2), 0, 0, sin(a/2)]
             half = 0.5 * self.applied[spec.child]
-            cz, sz = math.cos(half), math.sin(half)
-            w, x, y, z = (float(c) for c in out[spec.child])
-            out[spec.child] = np.array([cz * w - sz * z, cz * x - sz * y, cz * y + sz * x,
-                                        cz * z + sz * w])
+            yaw = (math.cos(half), 0.0, 0.0, math.sin(half))
+            out[spec.child] = np.array(fq.multiply(
+                yaw, fq.as_floats(out[spec.child], name=spec.child)))
         return out

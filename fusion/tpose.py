@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from ahrs_mocap.fusion import pose_plan as fq  # the same formulas on plain floats
 from ahrs_mocap.fusion import quaternion as quat
 from ahrs_mocap.fusion.network_calibration import (
     ARM_SEGMENTS,
@@ -144,15 +145,9 @@ class TposeCapture:
         history = self._history.get(node)
         if history is None:
             return
-        # on floats: this runs for every output of every worn node, and numpy's per-call
-        # cost on 4-vectors is many times the arithmetic
-        q = np.asarray(q_earth_sensor, dtype=np.float64)
-        if q.shape != (4,):
-            raise ValueError(f"q_earth_sensor must have shape (4,), got {q.shape}")
-        w, x, y, z = (float(c) for c in q)
-        norm = math.sqrt(w * w + x * x + y * y + z * z)
-        if not math.isfinite(norm) or norm == 0.0:
-            raise ValueError("cannot normalise a zero or non-finite quaternion")
+        # on floats (fusion.pose_plan): this runs for every output of every worn node, and
+        # numpy's per-call cost on 4-vectors is many times the arithmetic
+        w, x, y, z = fq.normalize(fq.as_floats(q_earth_sensor, name="q_earth_sensor"))
         t = float(host_time)
         if history.times and t < history.times[-1]:
             history.times.clear()
@@ -162,8 +157,8 @@ class TposeCapture:
             # the sign nearer the previous output (q and -q are the same rotation)
             pw, px, py, pz = history.quats[-1]
             if pw * w + px * x + py * y + pz * z < 0.0:
-                norm = -norm
-        q = np.array([w / norm, x / norm, y / norm, z / norm])
+                w, x, y, z = -w, -x, -y, -z
+        q = np.array([w, x, y, z])
         rate = None
         if gyr is not None:
             g = np.asarray(gyr, dtype=np.float64)
