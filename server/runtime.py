@@ -239,8 +239,8 @@ class Runtime:
                 pass
         self.nodes.stop_links()
         self.subject.stop()
-        self.heading_aids.stop()
         self.pipeline.stop()
+        self.heading_aids.stop()
         self.outputs.stop()
         active = self.recordings.active
         if active is not None:  # stop raced with a start

@@ -19,11 +19,10 @@ moments). Units: uT, m/s^2, rad/s, host s.
 
 Threads: the processing thread hands the samples of each batch (:meth:`flush`) to the
 background calibrators through a :class:`~server.services.worker_thread.WorkerThread`
-(``heading-aids``): their cost (a
-few tens of microseconds a sample, a fit of milliseconds to tens of milliseconds every
-100 banked samples) never delays a pose. An adoption comes back to the processing thread
-through ``adopt`` (the runtime posts it to the pipeline). Until :meth:`start` the work is
-done inline, on the caller's thread.
+(``heading-aids``): their cost (a few tens of microseconds a sample, a fit of
+milliseconds to tens of milliseconds every 100 banked samples) never delays a pose. An
+adoption comes back to the processing thread through ``adopt`` (the runtime posts it to
+the pipeline). Until :meth:`start` the work is done inline, on the caller's thread.
 """
 
 from __future__ import annotations
@@ -101,7 +100,8 @@ class HeadingAidsService:
             self.worker.start()
 
     def stop(self) -> None:
-        """Finish the queued samples' fits, then end the thread."""
+        """Finish the queued samples' fits, then end the thread (after the processing
+        thread stopped: the batch is the processing thread's own until then)."""
         self.flush()
         self.worker.stop()
 
