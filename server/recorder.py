@@ -1,16 +1,25 @@
 """One running take ("a recording"): every sample of every node as one CSV row, plus a
-JSON beside it, written by a writer thread (:class:`Recorder`). The takes on disk are
+JSON beside it (:class:`Recorder`). The takes on disk are
 :class:`server.recording_store.RecordingStore`'s; the columns and ids
 :mod:`server.recording_format`'s.
 
 Layout: ``<data_dir>/recordings/<id>.csv`` and ``<id>.json``.
 
-Durability: rows are handed to a writer thread (the pipeline never waits for the disk);
-it writes whatever has queued as one batch and flushes it to the operating system after
-every batch, at most every ``flush_interval_s`` (0.05 s: at 500 rows/s a batch is some
-25 rows, and the per-batch work is shared by them), so a crash or ``kill -9`` of the
-server loses at most the rows of the last 50 ms, and the file always ends at a row
-boundary or with one partial last line, which :meth:`RecordingStore.recover` trims. The
+Who does what: the processing thread hands each row to :meth:`Recorder.append` (a queue:
+it never waits for the disk). The take's writer thread gathers what has queued into one
+batch at most every ``flush_interval_s``, completes the rows (joint angles, the truth in
+simulation: ``fill_rows``), packs them into plain tuples and sends them to the take's
+writer process (:mod:`server.record_writer`), which formats the CSV lines, writes them
+and flushes them to the operating system before it answers: the formatting, most of a
+take's CPU, runs outside the server's GIL, on another core.
+
+Durability: every batch is flushed before the next is sent (0.05 s: at 500 rows/s a
+batch is some 25 rows, and the per-batch work is shared by them), so a crash or ``kill
+-9`` of the server loses at most the rows of the last 50 ms (the writer process writes
+what it was sent and ends when the server's end of its pipe closes), and the file always
+ends at a row boundary or with one partial last line, which
+:meth:`RecordingStore.recover` trims. A failed write (full disk) is answered with its
+error: the take stops itself with its rows kept (:meth:`Recorder._finish_failed`). The
 JSON is written atomically at start (``status: "running"``), after every
 :meth:`Recorder.update_metadata` (the start state of each node and every calibration
 change, written by the writer thread once the rows before them are flushed) and at stop
@@ -22,7 +31,9 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import marshal
 import queue
+import subprocess
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -34,12 +45,9 @@ from typing import Any
 import numpy as np
 
 from ahrs_mocap.server.atomic_files import write_json_atomic
+from ahrs_mocap.server.record_writer import CsvOpener, PackedRow, open_for_append, start_writer
 from ahrs_mocap.server.recording_format import (
-    QUATERNION_TEMPLATE,
-    NamedColumns,
-    SignContinuity,
     column_descriptions,
-    format_raw,
     recording_columns,
     trim_and_count,
     validate_recording_id,
@@ -83,19 +91,28 @@ class RecordingRow:
 _STOP = object()
 #: In the queue: the metadata changed, write the JSON once the rows before are written.
 _METADATA = object()
-#: Rows the writer derives and formats between two offers of the GIL (about 1 ms).
+#: Rows the writer thread completes and packs between two offers of the GIL.
 YIELD_EVERY_ROWS = 32
+#: Longest wait for the writer process to answer a batch or the close, s, once the take
+#: is closing (a disk that stopped answering is reported, not waited for forever).
+CLOSE_TIMEOUT_S = 60.0
 
 #: Completes a batch of rows in place before they are written (writer thread): joint
 #: angles from ``q_person_segments``, ``truth`` in simulation; vectorised over the batch.
 RowFiller = Callable[[list["RecordingRow"]], None]
 
 
+class WriterStopped(RuntimeError):
+    """The take's writer process ended or failed other than by a write error."""
+
+
 class Recorder:
-    """One running take: appends rows to ``<id>.csv`` from a writer thread.
+    """One running take: appends rows to ``<id>.csv`` through a writer thread and the
+    take's writer process.
 
     ``append`` is cheap and thread-safe and never blocks on the disk; ``close`` writes
-    the queued rows, flushes, closes the file and updates the JSON.
+    the queued rows, flushes, closes the file and updates the JSON. ``opener`` opens the
+    CSV in the writer process (:data:`server.record_writer.CsvOpener`; picklable).
     """
 
     def __init__(
@@ -112,6 +129,7 @@ class Recorder:
         flush_interval_s: float = 0.05,
         max_queued_rows: int = MAX_QUEUED_ROWS,
         on_failure: Callable[[Recorder], None] | None = None,
+        opener: CsvOpener = open_for_append,
     ) -> None:
         validate_recording_id(recording_id)
         try:
@@ -128,8 +146,6 @@ class Recorder:
         self.joint_names = list(joint_names)
         self.truth_names = list(truth_names)
         self.columns = recording_columns(self.joint_names, self.truth_names)
-        self._joint_columns = NamedColumns(self.joint_names)
-        self._truth_columns = NamedColumns(self.truth_names)
         self._batch_rows = batch_rows
         self._flush_interval_s = float(flush_interval_s)
         self._fill_rows = fill_rows
@@ -149,7 +165,6 @@ class Recorder:
         #: Rows handed to :meth:`append` and queued so far: the index of the next row.
         self.appended = 0
         self._on_failure = on_failure
-        self._sign = SignContinuity()
         self.metadata: dict[str, Any] = {
             "id": recording_id,
             "status": "running",
@@ -166,18 +181,19 @@ class Recorder:
         }
         # "x" refuses to overwrite an existing take of the same id.
         try:
-            self._file = open(self.csv_path, "x", encoding="utf-8", newline="")  # noqa: SIM115
+            header = open(self.csv_path, "x", encoding="utf-8", newline="")  # noqa: SIM115
         except FileExistsError:
             raise
         except OSError as exc:
             raise StorageError(f"cannot record: {describe_write_error(exc, directory)}") from exc
         try:
-            self._file.write(",".join(self.columns) + "\n")
-            self._file.flush()
+            with header:
+                header.write(",".join(self.columns) + "\n")
             write_json_atomic(self.json_path, self.metadata)
+            self._process, self._connection = start_writer(
+                self.csv_path, joint_names=self.joint_names, truth_names=self.truth_names,
+                opener=opener)
         except OSError as exc:  # nothing is left behind: no empty CSV, no JSON
-            with contextlib.suppress(OSError):
-                self._file.close()
             for path in (self.csv_path, self.json_path):
                 with contextlib.suppress(OSError):
                     path.unlink()
@@ -242,6 +258,7 @@ class Recorder:
             if not already:
                 self._queue.put(_STOP)
         self._thread.join()
+        self._wait_process()
         if self.failure is not None:  # the writer finished the take as failed
             return dict(self.metadata)
         if not already:
@@ -256,13 +273,6 @@ class Recorder:
                 self.metadata["error"] = str(self._error)
             write_json_atomic(self.json_path, self.metadata)
         return dict(self.metadata)
-
-    def _continuous_truth(self, node: str, truth: dict[str, float]) -> dict[str, float]:
-        for prefix, keys in (("tq", ("qw", "qx", "qy", "qz")), ("tp", ("pw", "px", "py", "pz"))):
-            if keys[0] in truth:
-                w, x, y, z = self._sign.floats(prefix + node, [truth[k] for k in keys])
-                truth[keys[0]], truth[keys[1]], truth[keys[2]], truth[keys[3]] = w, x, y, z
-        return truth
 
     # -- writer thread --------------------------------------------------------------
 
@@ -289,7 +299,7 @@ class Recorder:
                     batch = [item for item in batch if item is not _METADATA]
                 with self._lock:
                     self._queued -= len(batch)
-                lines: list[str] = []
+                packed: list[PackedRow] = []
                 for start in range(0, len(batch), YIELD_EVERY_ROWS):
                     chunk = batch[start:start + YIELD_EVERY_ROWS]
                     if self._fill_rows is not None:
@@ -298,28 +308,88 @@ class Recorder:
                         except Exception:  # derived columns lost, never the rows
                             log.exception("recording %s: cannot derive joint/truth columns",
                                           self.id)
-                    lines += [self._format(row) for row in chunk]
+                    packed += [self._pack(row) for row in chunk]
                     # let the pipeline have the GIL now rather than at the next forced
-                    # switch (5 ms): a batch takes milliseconds of Python
+                    # switch
                     time.sleep(0)
-                if lines:
-                    self._file.write("".join(lines))
-                    self._file.flush()
+                if packed:
+                    self._send(marshal.dumps(packed))
+                    self._count(packed)
                 if changed:
                     self._write_metadata()
                 next_write = time.monotonic() + self._flush_interval_s
+            self._send(b"")  # the writer process closes the file and ends
         except BaseException as exc:  # keep the file readable; the take stops itself
             log.exception("recording %s: writer failed", self.id)
             self._error = exc
             with self._lock:
                 self._closed = True
                 self.failure = (describe_write_error(exc, self.csv_path.parent)
-                                if isinstance(exc, OSError) else f"the writer failed: {exc!r}")
+                                if isinstance(exc, OSError) else str(exc)
+                                if isinstance(exc, WriterStopped) else
+                                f"the writer failed: {exc!r}")
         finally:
-            with contextlib.suppress(OSError):  # close() flushes: on a full disk it fails
-                self._file.close()
+            self._connection.close()
         if self.failure is not None:
+            self._wait_process()  # it closed the file when it answered
             self._finish_failed()
+
+    def _wait_process(self, timeout_s: float = CLOSE_TIMEOUT_S) -> None:
+        """Wait for the writer process to end (it ends once its socket closes)."""
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self._process.wait(timeout_s)
+
+    def _send(self, message: bytes) -> None:
+        """Send one message to the writer process and wait for its answer (the GIL is
+        free meanwhile); OSError with the writer's error when a write failed."""
+        try:
+            self._connection.send_bytes(message)
+            while not self._connection.poll(1.0):
+                if self._process.poll() is not None:
+                    break
+        except OSError as exc:
+            raise WriterStopped(
+                f"the writer process stopped (exit code {self._process.returncode})") from exc
+        try:
+            answer = marshal.loads(self._connection.recv_bytes())
+        except (EOFError, OSError) as exc:
+            self._wait_process(1.0)
+            raise WriterStopped(
+                f"the writer process stopped (exit code {self._process.returncode})") from exc
+        if answer[0] != "ok":
+            _, error_number, message_text = answer
+            if error_number is None:
+                raise WriterStopped(message_text)
+            raise OSError(error_number, message_text, str(self.csv_path))
+
+    def _pack(self, row: RecordingRow) -> PackedRow:
+        """The row as plain values for the writer process (writer thread)."""
+        gyr, acc, mag = row.gyr, row.acc, row.mag
+        q, p = row.q_earth_sensor, row.q_person_segment
+        joints = row.joints
+        truth = row.truth
+        return (
+            row.host_time - self.start_host_time, row.node, row.segment, row.seq,
+            row.node_time_us,
+            None if gyr is None else gyr.tolist(), None if acc is None else acc.tolist(),
+            None if mag is None else mag.tolist(),
+            None if q is None else q.tolist(), None if p is None else p.tolist(),
+            [joints.get(name) for name in self.joint_names] if self.joint_names else None,
+            [truth.get(name) for name in self.truth_names] if self.truth_names and truth
+            else None,
+        )
+
+    def _count(self, packed: list[PackedRow]) -> None:
+        """Count the rows the writer process has written (writer thread)."""
+        per_node = self._rows_per_node
+        last_t = self._last_t
+        for row in packed:
+            node = row[1]
+            per_node[node] = per_node.get(node, 0) + 1
+            if row[0] > last_t:
+                last_t = row[0]
+        self._last_t = last_t
+        self._rows += len(packed)
 
     def _write_metadata(self) -> None:
         """The JSON as it is now, atomically (writer thread): the rows it refers to are
@@ -354,31 +424,3 @@ class Recorder:
                       self.id, exc)
         if self._on_failure is not None:
             self._on_failure(self)
-
-    def _format(self, row: RecordingRow) -> str:
-        t = row.host_time - self.start_host_time
-        if t > self._last_t:
-            self._last_t = t
-        sign = self._sign.floats
-        q = row.q_earth_sensor
-        p = row.q_person_segment
-        fields = [
-            format(t, ".6f"),
-            row.node,
-            row.segment,
-            "" if row.seq is None else str(row.seq),
-            "" if row.node_time_us is None else str(row.node_time_us),
-            format_raw(row.gyr, row.acc, row.mag),
-            ",,," if q is None else QUATERNION_TEMPLATE % sign("q" + row.node, q.tolist()),
-            ",,," if p is None else QUATERNION_TEMPLATE % sign("p" + row.node, p.tolist()),
-        ]
-        if self.joint_names:
-            fields.append(self._joint_columns.format(row.joints))
-        if self.truth_names:
-            truth = row.truth
-            if truth:
-                truth = self._continuous_truth(row.node, dict(truth))
-            fields.append(self._truth_columns.format(truth))
-        self._rows += 1
-        self._rows_per_node[row.node] = self._rows_per_node.get(row.node, 0) + 1
-        return ",".join(fields) + "\n"

@@ -19,6 +19,7 @@ from typing import Any
 
 from ahrs_mocap.server.atomic_files import write_json_atomic
 from ahrs_mocap.server.domain_errors import ConflictError, NotFoundError
+from ahrs_mocap.server.record_writer import CsvOpener, open_for_append
 from ahrs_mocap.server.recorder import Recorder, RowFiller
 from ahrs_mocap.server.recording_format import (
     RECORDING_ID_RE,
@@ -68,11 +69,15 @@ class RecordingInfo:
 
 
 class RecordingStore:
-    """The takes under ``<data_dir>/recordings``; at most one running at a time."""
+    """The takes under ``<data_dir>/recordings``; at most one running at a time.
+    ``opener`` opens each take's CSV in its writer process
+    (:data:`server.record_writer.CsvOpener`)."""
 
     def __init__(self, data_dir: str | Path, *,
-                 min_free_bytes: int = DEFAULT_MIN_FREE_BYTES) -> None:
+                 min_free_bytes: int = DEFAULT_MIN_FREE_BYTES,
+                 opener: CsvOpener = open_for_append) -> None:
         self.directory = Path(data_dir) / "recordings"
+        self._opener = opener
         #: A take refuses to start with less free space than this, bytes.
         self.min_free_bytes = int(min_free_bytes)
         self._lock = threading.Lock()
@@ -164,7 +169,7 @@ class RecordingStore:
             self._active = Recorder(
                 self.directory, recording_id, start_host_time=start_host_time,
                 joint_names=joint_names, truth_names=truth_names, metadata=metadata,
-                fill_rows=fill_rows, on_failure=self._take_failed,
+                fill_rows=fill_rows, on_failure=self._take_failed, opener=self._opener,
             )
             self._warnings = []
             return self._active

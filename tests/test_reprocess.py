@@ -435,7 +435,7 @@ def test_api_reprocesses_in_a_worker_with_progress(take: Take) -> None:
         assert wait_for(complete, timeout_s=300, interval_s=0.05)
         assert seen[-1]["progress"] == 1.0 and seen[-1]["rows"] > 0
         processing = [s for s in seen if s["status"] == "processing"]
-        assert processing, "the take was never seen processing"
+        assert processing, f"the take was never seen processing: {seen[:3]}"
         assert all(0.0 <= float(s["progress"]) <= 1.0 for s in processing)  # type: ignore[arg-type]
         listed = {s["id"]: s for s in client.get("/api/recordings").json()}
         assert listed[new_id]["reprocessed_from"] == take.id

@@ -14,9 +14,11 @@ import json
 import subprocess
 import time
 from collections.abc import Iterator
+from functools import partial
 from pathlib import Path
 
 import pytest
+import storage_fault_files
 from fastapi.testclient import TestClient
 from polling import wait_for
 from test_serve_recorder import JOINTS, row
@@ -28,32 +30,10 @@ from ahrs_mocap.server.settings import ServeSettings
 from ahrs_mocap.server.storage_space import StorageError, describe_write_error
 
 
-class _FillingFile:
-    """The CSV file object of a take on a disk with ``room`` bytes left."""
-
-    def __init__(self, real, room: int) -> None:  # noqa: ANN001
-        self.real, self.room = real, room
-
-    def write(self, text: str) -> int:
-        data = text.encode()
-        if len(data) > self.room:
-            self.real.write(text[: self.room])  # a partial last line, as a real disk
-            self.room = 0
-            raise OSError(errno.ENOSPC, "No space left on device")
-        self.room -= len(data)
-        return self.real.write(text)
-
-    def flush(self) -> None:
-        self.real.flush()
-
-    def close(self) -> None:
-        self.real.close()
-
-
 def test_injected_full_disk_stops_the_take_and_keeps_its_rows(tmp_path: Path) -> None:
-    store = RecordingStore(tmp_path, min_free_bytes=0)
+    store = RecordingStore(tmp_path, min_free_bytes=0,
+                           opener=partial(storage_fault_files.filling, room=20_000))
     rec = store.start(start_host_time=100.0, joint_names=JOINTS)
-    rec._file = _FillingFile(rec._file, room=20_000)  # the injection point: the write
     appended = 0
     for i in range(5000):
         if not rec.append(row(i)):
@@ -188,22 +168,13 @@ def test_calibrations_on_a_read_only_disk_stay_in_memory_with_a_warning(tmp_path
 
 
 def test_a_disk_that_cannot_keep_up_stops_the_take_not_the_memory(tmp_path: Path) -> None:
-    import threading
-
     from ahrs_mocap.server.recorder import Recorder
 
-    release = threading.Event()
-
-    class _StuckFile(_FillingFile):
-        def write(self, text: str) -> int:
-            release.wait(30)  # a disk that stopped answering
-            return super().write(text)
-
+    release = tmp_path / "release"
     rec = Recorder(tmp_path, "20261217-120000-abcd", start_host_time=100.0, joint_names=JOINTS,
-                   max_queued_rows=50)
-    rec._file = _StuckFile(rec._file, room=10**9)
+                   max_queued_rows=50, opener=partial(storage_fault_files.stuck, release=release))
     accepted = sum(rec.append(row(i)) for i in range(500))
     assert accepted < 200  # bounded: the queue (50) and the batch in hand, not all 500
     assert rec.failure is not None and "cannot keep up" in rec.failure
-    release.set()
+    release.touch()
     assert rec.close()["status"] == "failed"
