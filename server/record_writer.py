@@ -5,7 +5,8 @@ The server's :class:`server.recorder.Recorder` packs each batch of rows into pla
 tuples (:data:`PackedRow`: floats, ints, strings, None) and sends it with
 :func:`marshal.dumps` over a socket pair (framed by ``multiprocessing``'s
 ``Connection``); this process
-formats them (:class:`PackedRowFormat`), writes them, flushes them to the operating
+completes and formats them (:class:`PackedRowFormat`: the joint angles from the
+segment orientations, sign-continuous quaternions), writes them, flushes them to the operating
 system and answers ``("ok",)``, or ``("error", errno, strerror)`` after a failed write
 (the file is closed and the process ends: the server stops the take with its rows kept).
 An empty message closes the file. End of file on the pipe (the server died) closes the
@@ -20,19 +21,26 @@ import pickle
 import socket
 import subprocess
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Protocol
 
+from ahrs_mocap.fusion.body import BodyModel
+from ahrs_mocap.fusion.pose_plan import JointAngleTracker
+from ahrs_mocap.server.recording_format import NamedColumns, SignContinuity
+
 #: One row for the writer: (t s since the take's start, node, segment, seq, node_time_us,
 #: gyr, acc, mag (3 floats or None each), q_earth_sensor, q_person_segment (4 floats or
-#: None each), joint values in the take's joint order (degrees, None where missing) or
-#: None, truth values in the take's truth order or None).
+#: None each), {joint: degrees} as given with the row, {segment: q_person (4 floats) or
+#: None where it was dropped} of the calibrated segments whose orientation changed since
+#: the row before (None: no body calibration in force; the joints given are written), and
+#: {truth name: value}; a name is missing where there is no value).
 PackedRow = tuple[float, str, str, int | None, int | None,
                   list[float] | None, list[float] | None, list[float] | None,
                   list[float] | None, list[float] | None,
-                  list[float | None] | None, list[float | None] | None]
+                  Mapping[str, float], Mapping[str, list[float] | None] | None,
+                  Mapping[str, float]]
 
 
 class CsvFile(Protocol):
@@ -67,81 +75,79 @@ def _fields(values: Sequence[float] | None, n: int) -> str:
 
 
 class PackedRowFormat:
-    """The CSV line of each packed row, in the order rows are written: quaternions made
+    """The CSV line of each packed row, in the order rows are written: the joint angles
+    from the segment orientations when the take has a body, quaternions made
     sign-continuous per node (``q`` and ``-q`` are one rotation; a plotted take should not
     jump between them), the truth's quaternions likewise, named values formatted again
-    only where they changed since the row before."""
+    only where their value object changed (the joint tracker keeps the unchanged ones)."""
 
-    def __init__(self, joint_names: Sequence[str], truth_names: Sequence[str]) -> None:
-        self._n_joints = len(joint_names)
-        self._n_truth = len(truth_names)
-        truth_index = {name: i for i, name in enumerate(truth_names)}
-        #: (key prefix, indices of w, x, y, z) of the truth's quaternions
+    def __init__(self, joint_names: Sequence[str], truth_names: Sequence[str], *,
+                 body: BodyModel | None = None) -> None:
+        self._joints = NamedColumns(joint_names) if joint_names else None
+        self._truth = NamedColumns(truth_names) if truth_names else None
+        #: the joint angles after each row from its segments' orientations
+        self._tracker = None if body is None else JointAngleTracker(body)
+        #: {segment: q_person} in force after the row before (new list objects where
+        #: they changed: the tracker recomputes only their joints)
+        self._q_person_segments: dict[str, list[float]] = {}
+        #: (key prefix, names of w, x, y, z) of the truth's quaternions
         self._truth_quaternions = [
-            (prefix, tuple(truth_index[k] for k in keys))
+            (prefix, keys)
             for prefix, keys in (("tq", ("qw", "qx", "qy", "qz")), ("tp", ("pw", "px", "py", "pz")))
-            if all(k in truth_index for k in keys)
+            if all(k in truth_names for k in keys)
         ]
-        self._last_sign: dict[str, tuple[float, float, float, float]] = {}
-        self._joint_cache: tuple[list[float | None], list[str]] = (
-            [None] * self._n_joints, [""] * self._n_joints)
-        self._truth_cache: tuple[list[float | None], list[str]] = (
-            [None] * self._n_truth, [""] * self._n_truth)
+        self._sign = SignContinuity()
 
-    def _continuous(self, key: str, q: Sequence[float]) -> tuple[float, float, float, float]:
-        """``q`` or ``-q``, whichever is nearer the last one of ``key``."""
-        w, x, y, z = q
-        last = self._last_sign.get(key)
-        if last is not None and last[0] * w + last[1] * x + last[2] * y + last[3] * z < 0.0:
-            w, x, y, z = -w, -x, -y, -z
-        q = self._last_sign[key] = (w, x, y, z)
-        return q
-
-    @staticmethod
-    def _named(values: Sequence[float | None] | None,
-               cache: tuple[list[float | None], list[str]]) -> str:
-        last, text = cache
-        if values is None:
-            values = [None] * len(last)
-        for i, value in enumerate(values):
-            if value != last[i] or (value is None) != (last[i] is None):
-                last[i] = value
-                text[i] = "" if value is None else format(value, ".7g")
-        return ",".join(text)
+    def _joint_angles(self, given: Mapping[str, float],
+                      changed: Mapping[str, list[float] | None] | None) -> Mapping[str, float]:
+        if self._tracker is None:
+            return given
+        if changed is None:
+            self._tracker.reset()
+            self._q_person_segments.clear()
+            return given
+        segments = self._q_person_segments
+        for name, q_person in changed.items():
+            if q_person is None:
+                segments.pop(name, None)
+            else:
+                segments[name] = q_person
+        return self._tracker.update(segments)
 
     def line(self, row: PackedRow) -> str:
         """The CSV line (with its newline) of one packed row."""
-        t, node, segment, seq, node_time_us, gyr, acc, mag, q, p, joints, truth = row
+        t, node, segment, seq, node_time_us, gyr, acc, mag, q, p, joints, changed, truth = row
+        sign = self._sign.floats
         fields = [
             format(t, ".6f"), node, segment,
             "" if seq is None else str(seq),
             "" if node_time_us is None else str(node_time_us),
             _fields(gyr, 3), _fields(acc, 3), _fields(mag, 3),
-            _fields(None if q is None else self._continuous("q" + node, q), 4),
-            _fields(None if p is None else self._continuous("p" + node, p), 4),
+            _fields(None if q is None else sign("q" + node, q), 4),
+            _fields(None if p is None else sign("p" + node, p), 4),
         ]
-        if self._n_joints:
-            fields.append(self._named(joints, self._joint_cache))
-        if self._n_truth:
-            if truth is not None and self._truth_quaternions:
-                truth = list(truth)
-                for prefix, indices in self._truth_quaternions:
-                    values = [truth[i] for i in indices]
-                    if values[0] is not None and None not in values:
-                        for i, v in zip(indices, self._continuous(prefix + node, values),
-                                        strict=True):
-                            truth[i] = v
-            fields.append(self._named(truth, self._truth_cache))
+        joints = self._joint_angles(joints, changed)
+        if self._joints is not None:
+            fields.append(self._joints.format(joints))
+        if self._truth is not None:
+            if truth and self._truth_quaternions:
+                truth = dict(truth)
+                for prefix, keys in self._truth_quaternions:
+                    if keys[0] in truth:
+                        (truth[keys[0]], truth[keys[1]], truth[keys[2]],
+                         truth[keys[3]]) = sign(prefix + node, [truth[k] for k in keys])
+            fields.append(self._truth.format(truth))
         return ",".join(fields) + "\n"
 
 
 def write_take(connection: Connection, csv_path: Path, joint_names: Sequence[str],
-               truth_names: Sequence[str], opener: CsvOpener) -> None:
+               truth_names: Sequence[str], opener: CsvOpener, *,
+               body: BodyModel | None = None) -> None:
     """The writer's loop (see the module's docstring)."""
     out: CsvFile | None = None
     try:
         out = opener(csv_path)
-        row_format = PackedRowFormat(joint_names, truth_names)
+        row_format = PackedRowFormat(joint_names, truth_names, body=body)
         while True:
             try:
                 data = connection.recv_bytes()
@@ -170,13 +176,15 @@ def write_take(connection: Connection, csv_path: Path, joint_names: Sequence[str
 
 
 def start_writer(csv_path: Path, *, joint_names: Sequence[str], truth_names: Sequence[str],
-                 opener: CsvOpener = open_for_append) -> tuple[subprocess.Popen[bytes], Connection]:
+                 body: BodyModel | None = None, opener: CsvOpener = open_for_append
+                 ) -> tuple[subprocess.Popen[bytes], Connection]:
     """Start the writer process of one take; returns it and the server's end of its
     socket. The process is a fresh interpreter (``python -m`` this module: nothing of the
     server's threads or state is copied into it) in a session of its own (Ctrl-C in the
     server's terminal stops the server, which ends the take in order, not the writer
     under it); it learns its take, and the server's ``sys.path`` (for an ``opener`` of
-    the server's), from the first two messages."""
+    the server's), from the first two messages. ``body``: the joint angles are computed
+    in the writer process from the rows' segment orientations."""
     ours, theirs = socket.socketpair()
     try:
         process = subprocess.Popen(
@@ -190,7 +198,7 @@ def start_writer(csv_path: Path, *, joint_names: Sequence[str], truth_names: Seq
     connection = Connection(ours.detach())
     connection.send_bytes(pickle.dumps(
         (str(csv_path), list(joint_names), list(truth_names), list(sys.path))))
-    connection.send_bytes(pickle.dumps(opener))
+    connection.send_bytes(pickle.dumps((opener, body)))
     return process, connection
 
 
@@ -199,11 +207,11 @@ def _main(fd: int) -> None:
     csv_path, joint_names, truth_names, sys_path = pickle.loads(connection.recv_bytes())
     sys.path[:] = sys_path
     try:
-        opener = pickle.loads(connection.recv_bytes())
+        opener, body = pickle.loads(connection.recv_bytes())
     except Exception as exc:  # noqa: BLE001 - said to the server, which stops the take
-        connection.send_bytes(marshal.dumps(("error", None, f"cannot open the CSV: {exc!r}")))
+        connection.send_bytes(marshal.dumps(("error", None, f"cannot start: {exc!r}")))
         return
-    write_take(connection, Path(csv_path), joint_names, truth_names, opener)
+    write_take(connection, Path(csv_path), joint_names, truth_names, opener, body=body)
 
 
 if __name__ == "__main__":

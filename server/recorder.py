@@ -44,6 +44,7 @@ from typing import Any
 
 import numpy as np
 
+from ahrs_mocap.fusion.body import BodyModel
 from ahrs_mocap.server.atomic_files import write_json_atomic
 from ahrs_mocap.server.record_writer import CsvOpener, PackedRow, open_for_append, start_writer
 from ahrs_mocap.server.recording_format import (
@@ -81,11 +82,13 @@ class RecordingRow:
     mag: np.ndarray | None  # (3,) uT, sensor frame, as received
     q_earth_sensor: np.ndarray | None  # (4,) NWU
     q_person_segment: np.ndarray | None  # (4,) person frame
-    joints: Mapping[str, float] = field(default_factory=dict)  # degrees
+    #: degrees; written as given unless a ``body`` was given to the take and the row
+    #: carries ``q_person_segments`` (the writer process computes them then)
+    joints: Mapping[str, float] = field(default_factory=dict)
     truth: Mapping[str, float] = field(default_factory=dict)  # keys without "truth_"
     truth_time_s: float | None = None  # simulation time of the sample, for fill_rows
-    #: {segment: q_person (4,)} of every calibrated segment after this sample, for a
-    #: ``fill_rows`` hook that derives the joint angles of a whole batch at once
+    #: {segment: q_person (4,)} of every calibrated segment after this sample (a changed
+    #: segment in a new array), from which the take's writer computes the joint angles
     q_person_segments: Mapping[str, np.ndarray] | None = None
 
 _STOP = object()
@@ -97,8 +100,8 @@ YIELD_EVERY_ROWS = 32
 #: is closing (a disk that stopped answering is reported, not waited for forever).
 CLOSE_TIMEOUT_S = 60.0
 
-#: Completes a batch of rows in place before they are written (writer thread): joint
-#: angles from ``q_person_segments``, ``truth`` in simulation; vectorised over the batch.
+#: Completes a batch of rows in place before they are written (writer thread): ``truth``
+#: in simulation, vectorised over the batch.
 RowFiller = Callable[[list["RecordingRow"]], None]
 
 
@@ -129,6 +132,7 @@ class Recorder:
         flush_interval_s: float = 0.05,
         max_queued_rows: int = MAX_QUEUED_ROWS,
         on_failure: Callable[[Recorder], None] | None = None,
+        body: BodyModel | None = None,
         opener: CsvOpener = open_for_append,
     ) -> None:
         validate_recording_id(recording_id)
@@ -149,6 +153,8 @@ class Recorder:
         self._batch_rows = batch_rows
         self._flush_interval_s = float(flush_interval_s)
         self._fill_rows = fill_rows
+        self._body = body
+        self._sent_segments: dict[str, np.ndarray] = {}
         self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._lock = threading.Lock()
         self._closed = False
@@ -192,7 +198,7 @@ class Recorder:
             write_json_atomic(self.json_path, self.metadata)
             self._process, self._connection = start_writer(
                 self.csv_path, joint_names=self.joint_names, truth_names=self.truth_names,
-                opener=opener)
+                body=body, opener=opener)
         except OSError as exc:  # nothing is left behind: no empty CSV, no JSON
             for path in (self.csv_path, self.json_path):
                 with contextlib.suppress(OSError):
@@ -366,18 +372,31 @@ class Recorder:
         """The row as plain values for the writer process (writer thread)."""
         gyr, acc, mag = row.gyr, row.acc, row.mag
         q, p = row.q_earth_sensor, row.q_person_segment
-        joints = row.joints
-        truth = row.truth
         return (
             row.host_time - self.start_host_time, row.node, row.segment, row.seq,
             row.node_time_us,
             None if gyr is None else gyr.tolist(), None if acc is None else acc.tolist(),
             None if mag is None else mag.tolist(),
             None if q is None else q.tolist(), None if p is None else p.tolist(),
-            [joints.get(name) for name in self.joint_names] if self.joint_names else None,
-            [truth.get(name) for name in self.truth_names] if self.truth_names and truth
-            else None,
+            row.joints, self._changed_segments(row.q_person_segments), row.truth,
         )
+
+    def _changed_segments(self, q_person_segments: Mapping[str, np.ndarray] | None
+                          ) -> dict[str, list[float] | None] | None:
+        """The segment orientations that changed since the row before, by identity (the
+        pipeline gives a changed segment a new array), None where one was dropped; None
+        when no body calibration is in force (writer thread)."""
+        sent = self._sent_segments
+        if not q_person_segments or self._body is None:
+            sent.clear()
+            return None
+        changed: dict[str, list[float] | None] = {
+            name: q.tolist() for name, q in q_person_segments.items() if sent.get(name) is not q}
+        for name in sent:
+            if name not in q_person_segments:
+                changed[name] = None
+        self._sent_segments = dict(q_person_segments)
+        return changed
 
     def _count(self, packed: list[PackedRow]) -> None:
         """Count the rows the writer process has written (writer thread)."""

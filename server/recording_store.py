@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ahrs_mocap.fusion.body import BodyModel
 from ahrs_mocap.server.atomic_files import write_json_atomic
 from ahrs_mocap.server.domain_errors import ConflictError, NotFoundError
 from ahrs_mocap.server.record_writer import CsvOpener, open_for_append
@@ -152,6 +153,7 @@ class RecordingStore:
         truth_names: Sequence[str] = (),
         metadata: Mapping[str, Any] | None = None,
         fill_rows: RowFiller | None = None,
+        body: BodyModel | None = None,
     ) -> Recorder:
         """Open a new take; RecordingConflict while another one runs."""
         with self._lock:
@@ -169,7 +171,8 @@ class RecordingStore:
             self._active = Recorder(
                 self.directory, recording_id, start_host_time=start_host_time,
                 joint_names=joint_names, truth_names=truth_names, metadata=metadata,
-                fill_rows=fill_rows, on_failure=self._take_failed, opener=self._opener,
+                fill_rows=fill_rows, body=body, on_failure=self._take_failed,
+                opener=self._opener,
             )
             self._warnings = []
             return self._active

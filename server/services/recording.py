@@ -4,7 +4,7 @@ lists, serves and deletes them).
 
 Each row holds the sample, the node's ``q_earth_sensor`` (NWU), its segment's
 ``q_person_segment`` and every calibrated segment's (person frame), the subject's time for
-the truth; the writer thread fills in the joint angles (degrees) and the truth.
+the truth; the take's writer fills in the truth and the joint angles (degrees).
 
 It also keeps the take's history for re-processing (:mod:`.take_history`): each node's
 pipeline state at its first row, and the log of calibration changes
@@ -21,7 +21,6 @@ import numpy as np
 
 from ahrs_mocap.fusion import filters
 from ahrs_mocap.fusion.body import BodyModel
-from ahrs_mocap.fusion.pose_plan import JointAngleTracker
 from ahrs_mocap.server import __version__
 from ahrs_mocap.server.links.sample import Sample
 from ahrs_mocap.server.node_pipeline import NodeOutput
@@ -82,7 +81,7 @@ class RecordingService:
         recorder = self.store.start(
             start_host_time=time.monotonic(), joint_names=self._joint_names,
             truth_names=self._truth_names, metadata=self._metadata(),
-            fill_rows=self._row_filler(),
+            fill_rows=self._row_filler(), body=self._body,
         )
         self._recorder = recorder  # the processing thread picks it up at its next sample
         return recorder
@@ -175,19 +174,14 @@ class RecordingService:
                 node.spec.name, row=row, on_board=sample.mag_calibrated,
                 t=float(format(row_time - recorder.start_host_time, ".6f")))
 
-    def _row_filler(self) -> Callable[[list[RecordingRow]], None]:
-        """The recorder hook of one take (writer thread, rows in order): the joint angles
-        after each row's sample, from the segment orientations it carries (only the
-        joints whose segments changed are recomputed), and the subject's truth."""
-        tracker = JointAngleTracker(self._body)
+    def _row_filler(self) -> Callable[[list[RecordingRow]], None] | None:
+        """The recorder hook of one take (writer thread): the subject's truth, when it
+        has any (the joint angles are the writer process's)."""
+        if not self._truth_names:
+            return None
         subject = self._subject
 
         def fill_rows(rows: list[RecordingRow]) -> None:
-            for row in rows:
-                if row.q_person_segments:
-                    row.joints = tracker.update(row.q_person_segments)
-                else:
-                    tracker.reset()
             truths = subject.truth_rows(
                 [(r.node, r.segment, r.truth_time_s or 0.0) for r in rows])
             for row, truth in zip(rows, truths, strict=True):
