@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import logging
 import os
 import signal
@@ -292,6 +293,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"no node configured: running a simulated person with {count} nodes "
               "(ground truth included)", file=sys.stderr, flush=True)
     _print_links_when_started(server, settings, access)
+    _freeze_when_started(server)
     # uvicorn handles SIGINT/SIGTERM (Ctrl-C): the app's shutdown stops the runtime,
     # closing a running recording. After its shutdown uvicorn raises the signal again
     # with the handler it found: SIGTERM's default would kill the process (exit -15)
@@ -392,6 +394,24 @@ def _print_links_when_started(server: Any, settings: Any, access: Any) -> None:
         print("\n".join(urls), flush=True)
 
     threading.Thread(target=wait, name="print-url", daemon=True).start()
+
+
+def _freeze_when_started(server: Any) -> None:
+    """Once uvicorn listens (the app, its runtime and scene started), move every object
+    alive then into the collector's permanent generation (:func:`gc.freeze`): the
+    modules, the app and the scene live as long as the process, and Python's full
+    (generation 2) collections no longer walk them. They did every few seconds, holding
+    the GIL ~100 ms each at 64 nodes x 100 Hz (the p99 of that case; docs/benchmarks.md)."""
+
+    def wait() -> None:
+        while not server.started:
+            if server.should_exit:
+                return
+            time.sleep(0.05)
+        gc.collect()  # garbage is collected, not frozen
+        gc.freeze()
+
+    threading.Thread(target=wait, name="gc-freeze", daemon=True).start()
 
 
 def scene_hooks() -> list[Any]:
