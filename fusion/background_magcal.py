@@ -40,6 +40,8 @@ angle term in percent of a radian, 1 % = 0.57 deg).
 from __future__ import annotations
 
 import math
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -292,6 +294,8 @@ class BackgroundMagCalibrator:
     _last: FloatArray | None = None
     _last_q: FloatArray | None = None
     _since_fit: int = 0
+    #: thread CPU time spent in the fits :meth:`feed` ran, s (for a budget over nodes)
+    fit_cpu_s: float = 0.0
 
     @property
     def samples(self) -> int:
@@ -305,11 +309,14 @@ class BackgroundMagCalibrator:
 
     def feed(self, t: float, mag: ArrayLike, acc: ArrayLike | None,
              gyr: ArrayLike | None = None, *,
-             q_earth_sensor: ArrayLike | None = None) -> Adoption | None:
+             q_earth_sensor: ArrayLike | None = None,
+             fit_allowed: Callable[[], bool] | None = None) -> Adoption | None:
         """One raw sample (uT, m/s^2, rad/s, sensor frame) at ``t`` s; an Adoption when a
         background fit was put in force by it. ``q_earth_sensor`` (4,): the filter's
         orientation, whose tilt gives the up direction of every sample for the
-        gyroscope-aided fit (None: only the quiet samples' up)."""
+        gyroscope-aided fit (None: only the quiet samples' up). ``fit_allowed``: asked
+        when a fit is due; False puts it off to the next sample kept (a CPU budget over
+        many nodes: :class:`server.services.fit_budget.FitBudget`)."""
         q_gyro = None if gyr is None else self._integrator.update(float(t), gyr)
         u = np.asarray(mag, dtype=np.float64)
         if u.shape != (3,):
@@ -346,8 +353,14 @@ class BackgroundMagCalibrator:
         self._since_fit += 1
         if self._since_fit < self.settings.fit_every or len(self._raw) < self.settings.min_samples:
             return None
+        if fit_allowed is not None and not fit_allowed():
+            return None
         self._since_fit = 0
-        return self.try_fit(t)
+        started = time.thread_time()
+        try:
+            return self.try_fit(t)
+        finally:
+            self.fit_cpu_s += time.thread_time() - started
 
     def try_fit(self, t: float) -> Adoption | None:
         """Fit the bank now; adopt and return the fit when clearly better."""

@@ -143,6 +143,7 @@ def test_the_fits_run_on_their_own_thread_and_give_the_inline_result(tmp_path) -
     samples still carrying the old calibration meanwhile do not undo it, a wizard's does."""
     import threading
 
+    from ahrs_mocap.server.services.fit_budget import FitBudget
     from ahrs_mocap.server.services.heading_aids import HeadingAidsService
 
     rec, exact = _arm()
@@ -156,6 +157,8 @@ def test_the_fits_run_on_their_own_thread_and_give_the_inline_result(tmp_path) -
     service = HeadingAidsService(
         aid="magnetometer", parents={}, adopt=lambda node, adoption: adopted.append(
             (node.spec.name, adoption, threading.current_thread().name)))
+    # fed faster than real time: no CPU budget here (tests/test_fit_budget.py has its own)
+    service.fit_budget = FitBudget(share=1.0, burst_s=3600.0)
     service.start()
     try:
         node = runtime.nodes.node(ARM)

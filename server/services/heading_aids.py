@@ -20,7 +20,10 @@ moments). Units: uT, m/s^2, rad/s, host s.
 Threads: the processing thread hands the samples of each batch (:meth:`flush`) to the
 background calibrators through a :class:`~server.services.worker_thread.WorkerThread`
 (``heading-aids``): their cost (a few tens of microseconds a sample, a fit of
-milliseconds to tens of milliseconds every 100 banked samples) never delays a pose. An
+milliseconds to tens of milliseconds every 100 banked samples) never delays a pose, and
+all nodes' fits together keep within a CPU budget there
+(:class:`~server.services.fit_budget.FitBudget`: 15 % of a core; a fit over it waits for
+a later sample). An
 adoption comes back to the processing thread through ``adopt`` (the runtime posts it to
 the pipeline). Until :meth:`start` the work is done inline, on the caller's thread.
 """
@@ -47,6 +50,7 @@ from ahrs_mocap.fusion.hinge_heading import (
 )
 from ahrs_mocap.server.links.sample import Sample
 from ahrs_mocap.server.node_pipeline import NodeOutput
+from ahrs_mocap.server.services.fit_budget import FitBudget
 from ahrs_mocap.server.services.nodes import NodeState
 from ahrs_mocap.server.services.worker_thread import WorkerThread
 
@@ -89,6 +93,9 @@ class HeadingAidsService:
         #: every background fit put in force: (node, adoption)
         self.adoptions: list[tuple[str, Adoption]] = []
         self.worker = WorkerThread(name="heading-aids")
+        #: the CPU the fits of all nodes may take together, while the worker runs
+        #: (inline, as on recorded input, every fit runs when it is due)
+        self.fit_budget = FitBudget()
         self._batch: list[tuple[Any, ...]] = []  # samples for the worker's next job
         #: node -> (the calibrations in force before its adoption, the adopted one):
         #: samples still carry one of the first until the adoption reaches the pipeline
@@ -166,7 +173,12 @@ class HeadingAidsService:
             calibrator.in_force = in_force
             calibrator.in_force_is_auto = False
         before = calibrator.in_force
-        adoption = calibrator.feed(taken_at, raw, acc, gyr, q_earth_sensor=q_earth_sensor)
+        spent = calibrator.fit_cpu_s
+        budget = self.fit_budget if self.worker.running else None
+        adoption = calibrator.feed(taken_at, raw, acc, gyr, q_earth_sensor=q_earth_sensor,
+                                   fit_allowed=None if budget is None else budget.allowed)
+        if budget is not None and calibrator.fit_cpu_s != spent:
+            budget.charge(calibrator.fit_cpu_s - spent)
         if adoption is None:
             return
         superseded = () if adopting is None else adopting[0]
