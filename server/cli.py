@@ -40,6 +40,11 @@ def _subcommand_parser(parser: argparse.ArgumentParser, name: str) -> argparse.A
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["serve"]:
+        from ahrs_mocap.server.commands.serve import single_threaded_blas
+
+        single_threaded_blas()  # before the parser's imports bring numpy in
     parser = build_parser()
     args, unknown = parser.parse_known_args(argv)
     if unknown:  # `mocap serve --bogus` gets serve's usage, not the top-level one

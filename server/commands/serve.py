@@ -227,6 +227,22 @@ def raise_settings(message: str) -> None:
 SWITCH_INTERVAL_S = 0.0005
 
 
+#: numpy's BLAS in one thread in the server (set before numpy is imported; a value in the
+#: environment wins). Its matrices are small (the fits' banks: 3,000 x 10 at most) and
+#: OpenBLAS's second thread sped nothing up, yet it kept spinning after each fit: a fit
+#: bench took 31.8 s of CPU with it against 16.0 s without, in the same 9.7 s, and the
+#: spinning thread took the core the nodes' simulator, the take's writer and the
+#: server's own threads needed (18.7 % of a core at 64 x 100; docs/benchmarks.md).
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def single_threaded_blas() -> None:
+    """Ask numpy's BLAS for one thread (takes effect when numpy is not imported yet:
+    ``mocap serve`` calls it before its parser imports the commands)."""
+    for name in BLAS_THREAD_VARIABLES:
+        os.environ.setdefault(name, "1")
+
+
 def run(args: argparse.Namespace) -> int:
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     logging.basicConfig(level=args.log_level.upper(),
