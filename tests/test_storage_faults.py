@@ -178,3 +178,33 @@ def test_a_disk_that_cannot_keep_up_stops_the_take_not_the_memory(tmp_path: Path
     assert rec.failure is not None and "cannot keep up" in rec.failure
     release.touch()
     assert rec.close()["status"] == "failed"
+
+
+def test_a_writer_process_that_dies_stops_the_take_with_its_rows_kept(tmp_path: Path) -> None:
+    """The take's CSV is written by a process of its own (server/record_writer.py): if it
+    dies, the take stops itself like on a full disk, every row it wrote kept."""
+    import os
+    import signal
+
+    store = RecordingStore(tmp_path, min_free_bytes=0)
+    rec = store.start(start_host_time=100.0, joint_names=JOINTS)
+    writer = rec._process
+    # a session of its own: Ctrl-C in the server's terminal does not reach it
+    assert os.getsid(writer.pid) != os.getsid(0)
+    for i in range(300):
+        assert rec.append(row(i))
+    assert wait_for(lambda: rec.rows == 300, timeout_s=20)
+    os.kill(writer.pid, signal.SIGKILL)
+    i = 300
+    while store.active is not None and i < 100_000:
+        rec.append(row(i))
+        i += 1
+        time.sleep(0.001)
+    assert store.active is None
+    assert rec.failure is not None and rec.failure.startswith("the writer process stopped")
+    meta = store.metadata(rec.id)
+    assert meta["status"] == "failed" and meta["error"] == rec.failure
+    with open(store.csv_path(rec.id), newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == meta["rows"] >= 300
+    assert [int(r["seq"]) for r in rows] == list(range(len(rows)))
