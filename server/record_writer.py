@@ -196,9 +196,15 @@ def start_writer(csv_path: Path, *, joint_names: Sequence[str], truth_names: Seq
     finally:
         theirs.close()
     connection = Connection(ours.detach())
-    connection.send_bytes(pickle.dumps(
-        (str(csv_path), list(joint_names), list(truth_names), list(sys.path))))
-    connection.send_bytes(pickle.dumps((opener, body)))
+    try:
+        connection.send_bytes(pickle.dumps(
+            (str(csv_path), list(joint_names), list(truth_names), list(sys.path))))
+        connection.send_bytes(pickle.dumps((opener, body)))
+    except BaseException:  # an opener that does not pickle: no writer left behind
+        connection.close()
+        process.kill()
+        process.wait()
+        raise
     return process, connection
 
 

@@ -7,16 +7,17 @@ Layout: ``<data_dir>/recordings/<id>.csv`` and ``<id>.json``.
 
 Who does what: the processing thread hands each row to :meth:`Recorder.append` (a queue:
 it never waits for the disk). The take's writer thread gathers what has queued into one
-batch at most every ``flush_interval_s``, completes the rows (joint angles, the truth in
-simulation: ``fill_rows``), packs them into plain tuples and sends them to the take's
-writer process (:mod:`server.record_writer`), which formats the CSV lines, writes them
-and flushes them to the operating system before it answers: the formatting, most of a
-take's CPU, runs outside the server's GIL, on another core.
+batch at most every ``flush_interval_s``, completes the rows (the truth in simulation:
+``fill_rows``), packs them into plain tuples (with the segment orientations that changed)
+and sends them to the take's writer process (:mod:`server.record_writer`), which derives
+the joint angles, formats the CSV lines, writes them and flushes them to the operating
+system before it answers: most of a take's CPU runs outside the server's GIL, on another
+core.
 
 Durability: every batch is flushed before the next is sent (0.05 s: at 500 rows/s a
 batch is some 25 rows, and the per-batch work is shared by them), so a crash or ``kill
 -9`` of the server loses at most the rows of the last 50 ms (the writer process writes
-what it was sent and ends when the server's end of its pipe closes), and the file always
+what it was sent and ends when the server's end of its socket closes), and the file always
 ends at a row boundary or with one partial last line, which
 :meth:`RecordingStore.recover` trims. A failed write (full disk) is answered with its
 error: the take stops itself with its rows kept (:meth:`Recorder._finish_failed`). The
@@ -96,8 +97,7 @@ _STOP = object()
 _METADATA = object()
 #: Rows the writer thread completes and packs between two offers of the GIL.
 YIELD_EVERY_ROWS = 32
-#: Longest wait for the writer process to answer a batch or the close, s, once the take
-#: is closing (a disk that stopped answering is reported, not waited for forever).
+#: Longest wait for the writer process to end once its take closed or failed, s.
 CLOSE_TIMEOUT_S = 60.0
 
 #: Completes a batch of rows in place before they are written (writer thread): ``truth``
@@ -199,11 +199,14 @@ class Recorder:
             self._process, self._connection = start_writer(
                 self.csv_path, joint_names=self.joint_names, truth_names=self.truth_names,
                 body=body, opener=opener)
-        except OSError as exc:  # nothing is left behind: no empty CSV, no JSON
+        except BaseException as exc:  # nothing is left behind: no empty CSV, no JSON
             for path in (self.csv_path, self.json_path):
                 with contextlib.suppress(OSError):
                     path.unlink()
-            raise StorageError(f"cannot record: {describe_write_error(exc, directory)}") from exc
+            if isinstance(exc, OSError):
+                raise StorageError(
+                    f"cannot record: {describe_write_error(exc, directory)}") from exc
+            raise
         self._thread = threading.Thread(
             target=self._write_loop, name=f"recorder-{recording_id}", daemon=True
         )
@@ -348,15 +351,12 @@ class Recorder:
     def _send(self, message: bytes) -> None:
         """Send one message to the writer process and wait for its answer (the GIL is
         free meanwhile); OSError with the writer's error when a write failed."""
-        try:
+        with contextlib.suppress(OSError):  # it ended: its last answer, if any, says why
             self._connection.send_bytes(message)
+        try:
             while not self._connection.poll(1.0):
                 if self._process.poll() is not None:
-                    break
-        except OSError as exc:
-            raise WriterStopped(
-                f"the writer process stopped (exit code {self._process.returncode})") from exc
-        try:
+                    break  # ended: what it sent before, or the end of the socket
             answer = marshal.loads(self._connection.recv_bytes())
         except (EOFError, OSError) as exc:
             self._wait_process(1.0)

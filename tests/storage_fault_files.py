@@ -53,3 +53,8 @@ def filling(path: Path, *, room: int) -> CsvFile:
 
 def stuck(path: Path, *, release: Path) -> CsvFile:
     return StuckFile(open_for_append(path), release)
+
+
+def refusing(path: Path) -> CsvFile:
+    """A disk that is full by the time the writer process opens the CSV."""
+    raise OSError(errno.ENOSPC, "No space left on device", str(path))

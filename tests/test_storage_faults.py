@@ -208,3 +208,24 @@ def test_a_writer_process_that_dies_stops_the_take_with_its_rows_kept(tmp_path: 
         rows = list(csv.DictReader(f))
     assert len(rows) == meta["rows"] >= 300
     assert [int(r["seq"]) for r in rows] == list(range(len(rows)))
+
+
+def test_a_writer_that_cannot_open_the_csv_stops_the_take_with_the_reason(
+        tmp_path: Path) -> None:
+    store = RecordingStore(tmp_path, min_free_bytes=0, opener=storage_fault_files.refusing)
+    rec = store.start(start_host_time=100.0, joint_names=JOINTS)
+    i = 0
+    while store.active is not None and i < 100_000:
+        rec.append(row(i))
+        i += 1
+        time.sleep(0.001)
+    assert rec.failure is not None and rec.failure.startswith("disk full (")
+    assert store.metadata(rec.id)["status"] == "failed"
+
+
+def test_an_opener_that_cannot_reach_the_writer_leaves_nothing_behind(tmp_path: Path) -> None:
+    store = RecordingStore(tmp_path, min_free_bytes=0, opener=lambda path: open(path, "a"))
+    with pytest.raises((AttributeError, TypeError), match="pickle|local object"):
+        store.start(start_host_time=100.0, joint_names=JOINTS)
+    assert store.active is None
+    assert not list((tmp_path / "recordings").iterdir())
