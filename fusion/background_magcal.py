@@ -296,6 +296,8 @@ class BackgroundMagCalibrator:
     _since_fit: int = 0
     #: thread CPU time spent in the fits :meth:`feed` ran, s (for a budget over nodes)
     fit_cpu_s: float = 0.0
+    #: fits :meth:`feed` ran
+    fits: int = 0
 
     @property
     def samples(self) -> int:
@@ -356,6 +358,7 @@ class BackgroundMagCalibrator:
         if fit_allowed is not None and not fit_allowed():
             return None
         self._since_fit = 0
+        self.fits += 1
         started = time.thread_time()
         try:
             return self.try_fit(t)

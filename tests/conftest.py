@@ -2,7 +2,8 @@
 a viser server for the scene tests, and the check that every test opening Chromium is
 marked ``browser``.
 
-At import (before any test imports pylsl) it points liblsl at ``tests/lsl_api.cfg``
+At import it asks numpy's BLAS for one thread (before any test imports numpy), and
+(before any test imports pylsl) it points liblsl at ``tests/lsl_api.cfg``
 through ``LSLAPICFG``, inherited by every process and subprocess of the suite: discovery
 on this machine only, no IPv6, known peer and listen address 127.0.0.1, so no LSL packet
 of the tests leaves loopback (liblsl reads its configuration once per process).
@@ -20,6 +21,11 @@ import pytest
 REPO_ROOT = Path(__file__).resolve().parent.parent
 LSL_CONFIG = Path(__file__).resolve().parent / "lsl_api.cfg"
 os.environ["LSLAPICFG"] = str(LSL_CONFIG)
+# numpy's BLAS in one thread, as `mocap serve` runs it (docs/design.md): on a 2-core
+# machine running two workers, OpenBLAS's caller spins while its second thread waits for
+# a core (one background fit measured 0.41 s of CPU that way, against 2 ms)
+for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_name, "1")
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

@@ -102,6 +102,7 @@ def test_the_live_worker_keeps_to_the_budget_inline_never_asks(tmp_path) -> None
     finally:
         live.stop()
     assert live.fit_budget.deferred > 0
-    fits_inline = inline.calibrator(ARM).fit_cpu_s
-    assert live.calibrator(ARM).fit_cpu_s < 0.5 * fits_inline
+    # the first fit emptied the bucket; the ones due after it waited (CPU seconds are not
+    # compared: a loaded machine inflates them)
+    assert live.calibrator(ARM).fits == 1 < inline.calibrator(ARM).fits
     np.testing.assert_equal(live.calibrator(ARM).samples, inline.calibrator(ARM).samples)
