@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 import pytest
+from fake_clock import FakeClock
 from test_heading_aids_live import ARM, _arm, _feed
 
 from ahrs_mocap.fusion.background_magcal import BackgroundMagCalibrator
@@ -16,16 +17,8 @@ from ahrs_mocap.server.services.fit_budget import FitBudget
 from ahrs_mocap.server.services.heading_aids import HeadingAidsService
 
 
-class _Clock:
-    def __init__(self) -> None:
-        self.now = 100.0
-
-    def __call__(self) -> float:
-        return self.now
-
-
 def test_the_bucket_fills_at_its_share_up_to_its_burst() -> None:
-    clock = _Clock()
+    clock = FakeClock()
     budget = FitBudget(share=0.1, burst_s=0.05, clock=clock)
     assert budget.allowed()
     budget.charge(0.08)  # a fit dearer than the burst: 0.03 s owed

@@ -7,6 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from fake_clock import FakeClock
 
 from ahrs_mocap.server.runtime import Runtime
 from ahrs_mocap.server.services.pose import ACTIVE_S, MAX_POSE_AGE_S, PoseService
@@ -14,34 +15,26 @@ from ahrs_mocap.server.settings import ServeSettings
 from ahrs_mocap.server.subject import RealSubject
 
 
-class Clock:
-    def __init__(self) -> None:
-        self.t = 100.0
-
-    def __call__(self) -> float:
-        return self.t
-
-
 @pytest.fixture
-def setup(tmp_path: Path) -> tuple[PoseService, Clock, list[str]]:
+def setup(tmp_path: Path) -> tuple[PoseService, FakeClock, list[str]]:
     runtime = Runtime(ServeSettings(data_dir=tmp_path))  # not started: nothing runs
-    clock = Clock()
+    clock = FakeClock()
     poses = PoseService(runtime.publisher, body=runtime.body, nodes=runtime.nodes,
                         body_calibration=runtime.body_calibration, subject=RealSubject(),
                         now=clock, started_at=0.0, clock=clock)
     return poses, clock, runtime.nodes.names()
 
 
-def instant(poses: PoseService, clock: Clock, names: list[str]) -> int:
+def instant(poses: PoseService, clock: FakeClock, names: list[str]) -> int:
     """Samples of ``names`` 10 ms after the last instant; the seq after publish_if_due."""
-    clock.t += 0.01
+    clock.now += 0.01
     for name in names:
         poses.changed(node=name)
     poses.publish_if_due(backlog=False)
     return poses.snapshot().seq
 
 
-def test_one_pose_per_complete_instant(setup: tuple[PoseService, Clock, list[str]]) -> None:
+def test_one_pose_per_complete_instant(setup: tuple[PoseService, FakeClock, list[str]]) -> None:
     poses, clock, names = setup
     assert len(names) == 5 and poses.due_in() is None
     assert instant(poses, clock, names) == 1  # every node at once: one pose
@@ -49,7 +42,7 @@ def test_one_pose_per_complete_instant(setup: tuple[PoseService, Clock, list[str
     # four of five: the instant is not complete, the pose waits for the fifth
     assert instant(poses, clock, names[:4]) == 2
     assert poses.due_in() == pytest.approx(1.0 / poses.pose_rate_hz)
-    clock.t += 0.0003
+    clock.now += 0.0003
     poses.publish_if_due(backlog=False)
     assert poses.snapshot().seq == 2
     poses.changed(node=names[4])
@@ -59,29 +52,29 @@ def test_one_pose_per_complete_instant(setup: tuple[PoseService, Clock, list[str
 
 
 def test_a_sample_waits_at_most_one_pose_period(
-        setup: tuple[PoseService, Clock, list[str]]) -> None:
+        setup: tuple[PoseService, FakeClock, list[str]]) -> None:
     poses, clock, names = setup
     instant(poses, clock, names)
     seq = instant(poses, clock, names[:4])  # the fifth has gone quiet
-    clock.t += 1.0 / poses.pose_rate_hz - 1e-6
+    clock.now += 1.0 / poses.pose_rate_hz - 1e-6
     poses.publish_if_due(backlog=False)
     assert poses.snapshot().seq == seq
-    clock.t += 2e-6
+    clock.now += 2e-6
     assert poses.due_in() == 0.0
     poses.publish_if_due(backlog=False)
     assert poses.snapshot().seq == seq + 1
     # once it has been quiet for ACTIVE_S, the four complete an instant on their own
     for _ in range(int(ACTIVE_S / 0.01) + 2):
-        clock.t += 0.01
+        clock.now += 0.01
         for name in names[:4]:
             poses.changed(node=name)
-        clock.t += 0.01
+        clock.now += 0.01
         poses.publish_if_due(backlog=False)
     before = poses.snapshot().seq
     assert instant(poses, clock, names[:4]) == before + 1
 
 
-def test_at_once_and_backlog(setup: tuple[PoseService, Clock, list[str]]) -> None:
+def test_at_once_and_backlog(setup: tuple[PoseService, FakeClock, list[str]]) -> None:
     poses, clock, names = setup
     instant(poses, clock, names)
     seq = instant(poses, clock, names[:1])
@@ -89,11 +82,11 @@ def test_at_once_and_backlog(setup: tuple[PoseService, Clock, list[str]]) -> Non
     poses.publish_if_due(backlog=False)
     assert poses.snapshot().seq == seq + 1
     # samples still queued: they come first while the last pose is recent
-    clock.t += 0.01
+    clock.now += 0.01
     for name in names:
         poses.changed(node=name)
     poses.publish_if_due(backlog=True)
     assert poses.snapshot().seq == seq + 1
-    clock.t += MAX_POSE_AGE_S
+    clock.now += MAX_POSE_AGE_S
     poses.publish_if_due(backlog=True)
     assert poses.snapshot().seq == seq + 2

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fake_clock import FakeClock
 from replay_support import WholeTake, same_rotation
 
 from ahrs_mocap.fusion.body import preset
@@ -214,14 +215,6 @@ def test_the_pose_of_a_frame_is_the_recorded_one(take: SyntheticTake, whole: Who
                 "seq": int(seq) if seq else None, "node_time_us": int(clock) if clock else None}
     finally:
         reader.close()
-
-
-class FakeClock:
-    def __init__(self) -> None:
-        self.now = 100.0
-
-    def __call__(self) -> float:
-        return self.now
 
 
 def test_the_playhead_plays_at_its_speed_and_stops_at_the_end() -> None:
