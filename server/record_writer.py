@@ -9,8 +9,8 @@ completes and formats them (:class:`PackedRowFormat`: the joint angles from the
 segment orientations, sign-continuous quaternions), writes them, flushes them to the operating
 system and answers ``("ok",)``, or ``("error", errno, strerror)`` after a failed write
 (the file is closed and the process ends: the server stops the take with its rows kept).
-An empty message closes the file. End of file on the pipe (the server died) closes the
-file too: every batch sent was written and flushed before its answer.
+An empty message closes the file. End of file on the socket (the server died) closes
+the file too: every batch sent was written and flushed before its answer.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from typing import Protocol
 
 from ahrs_mocap.fusion.body import BodyModel
 from ahrs_mocap.fusion.pose_plan import JointAngleTracker
-from ahrs_mocap.server.recording_format import NamedColumns, SignContinuity
+from ahrs_mocap.server.recording_format import NamedColumns, SignContinuity, format_floats
 
 #: One row for the writer: (t s since the take's start, node, segment, seq, node_time_us,
 #: gyr, acc, mag (3 floats or None each), q_earth_sensor, q_person_segment (4 floats or
@@ -59,19 +59,6 @@ CsvOpener = Callable[[Path], CsvFile]
 def open_for_append(path: Path) -> CsvFile:
     """The default :data:`CsvOpener`: the file itself, UTF-8, no newline translation."""
     return open(path, "a", encoding="utf-8", newline="")  # noqa: SIM115
-
-
-_G7 = "%.7g"
-
-
-_TEMPLATES = {n: ",".join([_G7] * n) for n in (3, 4)}
-
-
-def _fields(values: Sequence[float] | None, n: int) -> str:
-    """``n`` comma-separated fields (7 significant digits), empty for None."""
-    if values is None:
-        return "," * (n - 1)
-    return _TEMPLATES[n] % tuple(values)
 
 
 class PackedRowFormat:
@@ -122,9 +109,9 @@ class PackedRowFormat:
             format(t, ".6f"), node, segment,
             "" if seq is None else str(seq),
             "" if node_time_us is None else str(node_time_us),
-            _fields(gyr, 3), _fields(acc, 3), _fields(mag, 3),
-            _fields(None if q is None else sign("q" + node, q), 4),
-            _fields(None if p is None else sign("p" + node, p), 4),
+            format_floats(gyr, 3), format_floats(acc, 3), format_floats(mag, 3),
+            format_floats(None if q is None else sign("q" + node, q), 4),
+            format_floats(None if p is None else sign("p" + node, p), 4),
         ]
         joints = self._joint_angles(joints, changed)
         if self._joints is not None:

@@ -130,11 +130,16 @@ def _template(n: int) -> str:
     return template
 
 
+def format_floats(values: Sequence[float] | None, n: int) -> str:
+    """``n`` comma-separated fields (7 significant digits), empty for None."""
+    if values is None:
+        return "," * (n - 1)
+    return _template(n) % tuple(values)
+
+
 def format_vector(v: np.ndarray | None, n: int) -> str:
     """``n`` comma-separated fields of a vector (7 significant digits), empty for None."""
-    if v is None:
-        return "," * (n - 1)
-    return _template(n) % tuple(v.tolist())
+    return format_floats(None if v is None else v.tolist(), n)
 
 
 _RAW_TEMPLATE = _template(9)
