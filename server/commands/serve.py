@@ -41,6 +41,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -308,8 +309,8 @@ def run(args: argparse.Namespace) -> int:
         count = len(runtime.nodes.names())
         print(f"no node configured: running a simulated person with {count} nodes "
               "(ground truth included)", file=sys.stderr, flush=True)
-    _print_links_when_started(server, settings, access)
-    _freeze_when_started(server)
+    _when_started(server, lambda: _print_links(server, settings, access),
+                  _freeze_startup_objects)
     # uvicorn handles SIGINT/SIGTERM (Ctrl-C): the app's shutdown stops the runtime,
     # closing a running recording. After its shutdown uvicorn raises the signal again
     # with the handler it found: SIGTERM's default would kill the process (exit -15)
@@ -385,49 +386,49 @@ def _shutdown_aware_server(config: Any, notice: Any) -> Any:
     return ShutdownAwareServer(config)
 
 
-def _print_links_when_started(server: Any, settings: Any, access: Any) -> None:
-    """Print the URLs to open on stdout, one a line, once uvicorn listens (the real port
-    when --port 0); what they are for on stderr."""
-    from ahrs_mocap.server.commands.serve_access import links
+def _when_started(server: Any, *actions: Callable[[], None]) -> None:
+    """Run ``actions`` in order, on a thread of their own, once uvicorn listens (none
+    when it exits before)."""
 
     def wait() -> None:
         while not server.started:
             if server.should_exit:
                 return
             time.sleep(0.02)
-        port = server.servers[0].sockets[0].getsockname()[1]
-        urls = links(settings, port=port, token=access.token)
-        if settings.network_bind:
-            print(f"listening on {settings.host}:{port}, reachable from other machines: "
-                  "open one of these links there", file=sys.stderr, flush=True)
-        if access.token is not None:
-            if access.token_file is not None:
-                kept = f"kept in {access.token_file} (mode 0600)"
-            else:
-                kept = "kept in memory for this run" if access.generated else "given by you"
-            print(f"access token {kept}; the link signs a browser in (a cookie), scripts "
-                  "send 'Authorization: Bearer <token>'", file=sys.stderr, flush=True)
-        print("\n".join(urls), flush=True)
+        for action in actions:
+            action()
 
-    threading.Thread(target=wait, name="print-url", daemon=True).start()
+    threading.Thread(target=wait, name="after-start", daemon=True).start()
 
 
-def _freeze_when_started(server: Any) -> None:
-    """Once uvicorn listens (the app, its runtime and scene started), move every object
-    alive then into the collector's permanent generation (:func:`gc.freeze`): the
-    modules, the app and the scene live as long as the process, and Python's full
-    (generation 2) collections no longer walk them. They did every few seconds, holding
-    the GIL ~100 ms each at 64 nodes x 100 Hz (the p99 of that case; docs/benchmarks.md)."""
+def _print_links(server: Any, settings: Any, access: Any) -> None:
+    """Print the URLs to open on stdout, one a line (the real port when --port 0); what
+    they are for on stderr."""
+    from ahrs_mocap.server.commands.serve_access import links
 
-    def wait() -> None:
-        while not server.started:
-            if server.should_exit:
-                return
-            time.sleep(0.05)
-        gc.collect()  # garbage is collected, not frozen
-        gc.freeze()
+    port = server.servers[0].sockets[0].getsockname()[1]
+    urls = links(settings, port=port, token=access.token)
+    if settings.network_bind:
+        print(f"listening on {settings.host}:{port}, reachable from other machines: "
+              "open one of these links there", file=sys.stderr, flush=True)
+    if access.token is not None:
+        if access.token_file is not None:
+            kept = f"kept in {access.token_file} (mode 0600)"
+        else:
+            kept = "kept in memory for this run" if access.generated else "given by you"
+        print(f"access token {kept}; the link signs a browser in (a cookie), scripts "
+              "send 'Authorization: Bearer <token>'", file=sys.stderr, flush=True)
+    print("\n".join(urls), flush=True)
 
-    threading.Thread(target=wait, name="gc-freeze", daemon=True).start()
+
+def _freeze_startup_objects() -> None:
+    """Move every object alive once uvicorn listens (the app, its runtime and scene
+    started) into the collector's permanent generation (:func:`gc.freeze`): the modules,
+    the app and the scene live as long as the process, and Python's full (generation 2)
+    collections no longer walk them. They did every few seconds, holding the GIL ~100 ms
+    each at 64 nodes x 100 Hz (the p99 of that case; docs/benchmarks.md)."""
+    gc.collect()  # garbage is collected, not frozen
+    gc.freeze()
 
 
 def scene_hooks() -> list[Any]:
