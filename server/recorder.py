@@ -70,8 +70,8 @@ MAX_QUEUED_ROWS = 100_000
 
 @dataclass(slots=True)
 class RecordingRow:
-    """One sample of one node as the pipeline saw it (arrays are not copied: pass fresh
-    arrays that nobody mutates afterwards)."""
+    """One sample of one node as the pipeline saw it (arrays and mappings are not copied:
+    pass fresh ones that nobody mutates afterwards)."""
 
     host_time: float  # s, host clock (time.monotonic()) when the sample was taken
     node: str
@@ -154,7 +154,9 @@ class Recorder:
         self._flush_interval_s = float(flush_interval_s)
         self._fill_rows = fill_rows
         self._body = body
-        self._sent_segments: dict[str, np.ndarray] = {}
+        #: the q_person_segments of the row before (the mapping itself: rows are not
+        #: mutated once appended)
+        self._sent_segments: Mapping[str, np.ndarray] = {}
         self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._lock = threading.Lock()
         self._closed = False
@@ -388,14 +390,14 @@ class Recorder:
         when no body calibration is in force (writer thread)."""
         sent = self._sent_segments
         if not q_person_segments or self._body is None:
-            sent.clear()
+            self._sent_segments = {}
             return None
         changed: dict[str, list[float] | None] = {
             name: q.tolist() for name, q in q_person_segments.items() if sent.get(name) is not q}
         for name in sent:
             if name not in q_person_segments:
                 changed[name] = None
-        self._sent_segments = dict(q_person_segments)
+        self._sent_segments = q_person_segments
         return changed
 
     def _count(self, packed: list[PackedRow]) -> None:
