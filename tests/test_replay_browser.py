@@ -156,8 +156,14 @@ def test_scrub_to_the_middle_shows_that_instant(app: ReplayApp, page: Any, tmp_p
                                                 ) -> None:
     duration = replay_state(page, app)["duration_s"]
     scrub(page, 0.5)
-    wait_until(lambda: abs(replay_state(page, app)["t"] - 0.5 * duration) < 0.12 * duration,
-               timeout_s=30, what="the playhead in the middle")
+    try:
+        wait_until(lambda: abs(replay_state(page, app)["t"] - 0.5 * duration)
+                   < 0.12 * duration, timeout_s=30, what="the playhead in the middle")
+    except AssertionError as exc:  # say where it was and what the panel shows
+        shot(page, "replay_scrub_missed")
+        raise AssertionError(f"{exc}: playhead at {replay_state(page, app)['t']:.3f} s of "
+                             f"{duration:.3f} s (test-artifacts/replay_scrub_missed.png)"
+                             ) from None
     state = replay_state(page, app)
     t = state["t"]
     # the pose served is the CSV row of that instant

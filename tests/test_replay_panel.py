@@ -110,3 +110,57 @@ def test_the_status_line_and_the_folder_say_where_the_replay_is() -> None:
     assert "?end=40.000000" in export_links(state(end=40.0))
     assert on_step(2.14751, 0.01, 65.4) == 2.15
     assert on_step(70.0, 0.01, 65.4) == 65.4 and on_step(-1.0, 0.01, 65.4) == 0.0
+
+
+def test_a_scrub_is_not_undone_by_a_refresh_before_its_seek(
+        viser_server, take: tuple[Path, SyntheticTake]) -> None:
+    """viser applies a user's slider value on its event loop and runs the callback after;
+    a refresh in between wrote the old playhead back, and the seek then read that (the
+    browser test's scrub once stayed where it was on a busy CI machine). The refresh now
+    leaves a slider the user just moved alone until its seek lands (at most
+    ``SCRUB_HOLD_S``), and the callback reads the value on the loop."""
+    import asyncio
+    import time
+    from types import SimpleNamespace
+
+    from ahrs_mocap.server.runtime import Runtime
+    from ahrs_mocap.server.scene.recording_panel import RecordingPanel
+    from ahrs_mocap.server.scene.replay_panel import SCRUB_HOLD_S, ReplayPanel
+    from ahrs_mocap.server.settings import ServeSettings
+
+    data_dir, synthetic = take
+    runtime = Runtime(ServeSettings(data_dir=data_dir))
+    recording = RecordingPanel(viser_server, runtime.recording)
+    panel = ReplayPanel(viser_server, runtime.replay, recording=recording, order=10.0)
+    try:
+        runtime.replay.open(synthetic.id)
+        runtime.replay.seek(2.0)
+        panel.refresh()
+        assert panel.time.value == 2.0
+
+        def user_moves_slider_to(t: float, *, seconds_ago: float = 0.0) -> None:
+            # what viser's _handle_gui_updates does with a client's GuiUpdateMessage
+            panel.time._impl.value = t
+            panel.time._impl.update_timestamp = time.time() - seconds_ago
+
+        user_moves_slider_to(8.0)
+        panel.refresh()  # the refresh thread runs before the thread that would seek
+        assert panel.time.value == 8.0
+        assert runtime.replay.current().t == 2.0
+        client_event = SimpleNamespace(client=object(), client_id=1, target=panel.time)
+        asyncio.run(panel._on_scrub(client_event))
+        assert runtime.replay.current().t == pytest.approx(8.0)
+        runtime.replay.seek(3.0)  # the seek landed: the slider follows the playhead again
+        panel.refresh()
+        assert panel.time.value == 3.0
+        # a move whose seek never came is left alone only for SCRUB_HOLD_S
+        user_moves_slider_to(9.0, seconds_ago=SCRUB_HOLD_S + 0.1)
+        panel.refresh()
+        assert panel.time.value == 3.0
+        # a move by the server itself (no client) is not a scrub
+        server_event = SimpleNamespace(client=None, client_id=None, target=panel.time)
+        asyncio.run(panel._on_scrub(server_event))
+        assert runtime.replay.current().t == 3.0
+    finally:
+        runtime.replay.close()
+        recording.close()

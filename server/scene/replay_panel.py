@@ -13,13 +13,19 @@ to live). Times are seconds of the take.
 Button callbacks run in viser's thread pool, :meth:`ReplayPanel.refresh` in the scene's
 refresh thread; the service is thread-safe, and a lock orders the widget updates.
 Values the server assigns to the slider or the dropdown call their callbacks without a
-client, which are ignored (only a user's change seeks).
+client, which are ignored (only a user's change seeks). A user's scrub is read on the event
+loop the moment viser applies it (the seek itself then runs in a thread), and the refresh
+leaves a slider the user just moved alone for :data:`SCRUB_HOLD_S`: otherwise a refresh
+between the two could write the old playhead back, and the seek would read that instead
+of where the user clicked.
 """
 
 from __future__ import annotations
 
+import asyncio
 import math
 import threading
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -41,6 +47,9 @@ if TYPE_CHECKING:
 SPEEDS: dict[str, float] = {"0.25x": 0.25, "0.5x": 0.5, "1x": 1.0, "2x": 2.0, "4x": 4.0}
 NO_REPLAY = ("No replay. Choose a take under **Recording** and press **Replay take**: the "
              "scene shows it instead of the live nodes (which keep running).")
+#: Seconds at most the refresh leaves the Time slider alone after a user moved it, until
+#: the scrub's seek has landed.
+SCRUB_HOLD_S = 1.0
 TRANSPORT = ("Play", "Pause", "-1 frame", "+1 frame")
 MARKS = ("Set in", "Set out", "Clear")
 #: Colours of the timeline bar (CSS): track, in-out range, playhead.
@@ -179,6 +188,7 @@ class ReplayPanel:
         self.recording = recording
         self._lock = threading.RLock()
         self._slider_key: _SliderKey | None = None
+        self._slider_stamp = 0.0  # the slider's update_timestamp after the server's last write
         gui = viser_server.gui
         with recording.folder:  # under the chosen take's details, before Download CSV
             self.replay_button = gui.add_button(
@@ -229,7 +239,14 @@ class ReplayPanel:
                 marks=tuple(marks), order=self.timeline.order + 0.5,
                 hint="Drag or click to show any time of the take")
         slider.on_update(self._on_scrub)
+        self._slider_stamp = slider.update_timestamp
         return slider
+
+    def _scrubbed_just_now(self) -> bool:
+        """Whether a user moved the Time slider within :data:`SCRUB_HOLD_S` (viser stamps
+        every change; the server's own writes are remembered in ``_slider_stamp``)."""
+        stamp = self.time.update_timestamp
+        return stamp != self._slider_stamp and time.time() - stamp < SCRUB_HOLD_S
 
     def _rebuild_slider(self, state: ReplayState) -> None:
         key = _SliderKey(state.recording_id, state.duration_s, state.frame_s, state.start,
@@ -274,8 +291,10 @@ class ReplayPanel:
             if self.timeline.content != html:
                 self.timeline.content = html
             value = on_step(state.t, self.time.step, state.duration_s)
-            if abs(self.time.value - value) > 0.5 * self.time.step:
+            if (abs(self.time.value - value) > 0.5 * self.time.step
+                    and not self._scrubbed_just_now()):
                 self.time.value = value
+                self._slider_stamp = self.time.update_timestamp
             # only a change of the replay's speed moves the dropdown (as the outputs'
             # boxes: an unchanged state written back could overwrite a choice not yet seen
             # by its callback)
@@ -312,11 +331,17 @@ class ReplayPanel:
         if action is not None:
             self._do(event, "Replay", action)
 
-    def _on_scrub(self, event: Any) -> None:
+    async def _on_scrub(self, event: Any) -> None:
+        """A user's scrub: the value is read here on the event loop, right after viser
+        applied it (a thread-pool callback could read a value the refresh wrote back in
+        between); the seek runs in a thread."""
         if getattr(event, "client", None) is None:  # the server moved it: not a scrub
             return
-        value = float(event.target.value)
-        self._do(event, "Replay", lambda: self.service.seek(value))
+        value, stamp = float(event.target.value), event.target.update_timestamp
+        await asyncio.to_thread(self._do, event, "Replay", lambda: self.service.seek(value))
+        with self._lock:  # this scrub has landed: the slider follows the playhead again
+            if self.time.update_timestamp == stamp:
+                self._slider_stamp = stamp
 
     def _on_speed(self, event: Any) -> None:
         if getattr(event, "client", None) is None:
