@@ -10,13 +10,37 @@ ever skips to the newest pose and costs no memory (docs/design.md "Threads").
 from __future__ import annotations
 
 import asyncio
-import json
 import threading
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+import msgspec
+import numpy as np
+
 from ahrs_mocap.server.stream_tap import StreamTap
+
+
+def _builtin(value: Any) -> Any:
+    """numpy scalars and arrays as Python numbers and lists (msgspec's hook for types it
+    does not encode itself)."""
+    if isinstance(value, np.generic | np.ndarray):
+        return value.tolist()
+    raise TypeError(f"cannot encode {type(value).__name__} as JSON")
+
+
+#: Compact JSON of the pose messages: msgspec's encoder, several times faster than the
+#: standard library's for these dicts of floats (every ``/ws/pose`` message is encoded
+#: once, at up to the pipeline's rate). Floats keep their shortest round-trip digits
+#: (``1e-05`` is written ``0.00001``); NaN and infinities become ``null``, which
+#: ``JSON.parse`` accepts (the standard library's ``NaN`` is not JSON).
+_ENCODER = msgspec.json.Encoder(enc_hook=_builtin)
+
+
+def compact_json(value: Any) -> str:
+    """``value`` (dicts, lists, tuples, str, numbers, None, numpy values) as compact
+    JSON text."""
+    return _ENCODER.encode(value).decode("utf-8")
 
 
 class SharedJson(dict):
@@ -31,7 +55,7 @@ class SharedJson(dict):
         try:
             return self._text
         except AttributeError:
-            self._text: str = json.dumps(self, separators=(",", ":"))
+            self._text: str = compact_json(self)
             return self._text
 
 
@@ -78,11 +102,11 @@ class PoseSnapshot:
             message = self.to_dict()
             truth = message["truth"]
             if isinstance(truth, SharedJson):
-                head = json.dumps({**message, "truth": None}, separators=(",", ":"))
+                head = compact_json({**message, "truth": None})
                 # the "truth" key comes last: replace its null by the shared text
                 self._text = head[: -len("null}")] + truth.json() + "}"
             else:
-                self._text = json.dumps(message, separators=(",", ":"))
+                self._text = compact_json(message)
         return self._text
 
 
