@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from ahrs_mocap.fusion import quaternion as quat
-from ahrs_mocap.server.services.capture_feed import ASKED_RECENTLY_S, CaptureFeed
+from ahrs_mocap.server.services.capture_feed import ASKED_RECENTLY_S, MIN_INTERVAL_S, CaptureFeed
 
 SEGMENT_OF = {"chest": "lower_chest", "arm": "right_upper_arm", "shank": "right_shank"}
 
@@ -50,3 +50,25 @@ def test_digest_feeds_ahead_only_while_asked_and_matches_feeding_at_the_ask() ->
         ahead.append(*output)
     assert ahead.digest(max_outputs=10_000) is False
     assert len(ahead._feed) == 3 * int((ASKED_RECENTLY_S + 0.5) * 100)
+
+
+def test_a_fast_node_is_kept_at_most_every_min_interval() -> None:
+    """240 Hz outputs are kept every other one (120 a second), 100 Hz ones all; a node's
+    time that goes back (a restarted clock) is kept; each node keeps to its own last."""
+    assert MIN_INTERVAL_S == 0.008
+    fast, slow = CaptureFeed(SEGMENT_OF), CaptureFeed(SEGMENT_OF)
+    for output in _outputs(0.0, 1.0, rate_hz=240.0):
+        fast.append(*output)
+    for output in _outputs(0.0, 1.0, rate_hz=100.0):
+        slow.append(*output)
+    assert len(fast._feed) == 3 * 120 and len(slow._feed) == 3 * 100
+    kept = [t for name, t, _, _ in fast._feed if name == "arm"]
+    assert len(kept) == 120 and np.allclose(np.diff(kept), 2 / 240.0)
+    q = quat.normalize(np.array([1.0, 0.0, 0.0, 0.0]))
+    fast.append("arm", 0.5, q, None)  # back in time: kept
+    fast.append("arm", 0.503, q, None)  # 3 ms later: not
+    fast.append("chest", 238 / 240 + 0.005, q, None)  # 5 ms after the chest's last: not
+    fast.append("chest", 1.0, q, None)  # 8.3 ms after it: kept
+    assert [(n, t) for n, t, _, _ in list(fast._feed)[-2:]] == [("arm", 0.5), ("chest", 1.0)]
+    tpose, _ = fast.captures()
+    assert len(tpose._history["arm"].times) > 0

@@ -20,6 +20,11 @@ LEAN_WINDOW_S = 0.5
 #: Filter outputs kept for the captures until they are asked, s (longer than a capture's
 #: own history, fusion.tpose.StillnessSettings.history_s).
 CAPTURE_FEED_S = 4.0
+#: A node's outputs closer than this to the last one kept are not kept, s: the captures
+#: judge stillness over 0.5 to 1 s, for which 125 outputs a second are plenty, and a node
+#: at 240 Hz then costs the captures what one at 100 Hz does (every output kept below
+#: 125 Hz). The gyroscope rates of the outputs skipped are not looked at.
+MIN_INTERVAL_S = 0.008
 #: The captures are fed ahead, in the processing thread's idle moments
 #: (:meth:`CaptureFeed.digest`), while they were asked within this long, s: a watch that
 #: asks every 0.2 s then finds them fed instead of feeding 0.2 s of outputs at once.
@@ -45,6 +50,7 @@ class CaptureFeed:
         #: (node, host time, q_earth_sensor, gyr) of the last CAPTURE_FEED_S
         self._feed: deque[tuple[str, float, np.ndarray, Any]] = deque()
         self._asked_at = -math.inf  # host time of the newest output when last asked
+        self._kept_at: dict[str, float] = {}  # node -> host time of its last output kept
 
     @property
     def has_tpose(self) -> bool:
@@ -55,9 +61,14 @@ class CaptureFeed:
         return self._lean is not None
 
     def append(self, name: str, taken_at: float, q: np.ndarray, gyr: Any) -> None:
-        """Keep one filter output of a worn node (processing thread)."""
+        """Keep one filter output of a worn node (processing thread), unless the node's
+        last one kept is less than MIN_INTERVAL_S older (a time that went back is kept)."""
         if self._tpose is None:
             return
+        kept_at = self._kept_at.get(name)
+        if kept_at is not None and 0.0 <= taken_at - kept_at < MIN_INTERVAL_S:
+            return
+        self._kept_at[name] = taken_at
         feed = self._feed
         feed.append((name, taken_at, q, gyr))
         horizon = taken_at - CAPTURE_FEED_S
@@ -99,6 +110,7 @@ class CaptureFeed:
         """Drop every sample held (the captures and the feed): a capture now refuses as
         missing until new samples arrive."""
         self._feed.clear()
+        self._kept_at.clear()
         tpose, lean = self._tpose, self._lean
         for capture in (tpose, lean):
             if capture is not None:
