@@ -421,12 +421,15 @@ def test_api_reprocesses_in_a_worker_with_progress(take: Take) -> None:
         assert r.status_code == 202, r.text
         new_id = r.json()["id"]
         assert new_id != take.id and r.json()["reprocessed_from"] == take.id
+        # the 202's take is the one being written (a first GET after it may already find
+        # it complete on a fast run)
+        assert r.json()["status"] == "processing", r.json()
         busy = client.delete(f"/api/recordings/{new_id}")
         assert busy.status_code in (204, 409)  # 409 unless it finished already
         if busy.status_code == 204:
             pytest.fail("the re-processing finished before the first request")
         assert "being re-processed" in busy.text
-        seen: list[dict[str, object]] = []
+        seen: list[dict[str, object]] = [r.json()]
 
         def complete() -> bool:
             seen.append(client.get(f"/api/recordings/{new_id}").json())
