@@ -271,6 +271,81 @@ def adoption_verdict(candidate: Quality, current: Quality | None, *,
             "calibration in force on the same samples")
 
 
+@dataclass(frozen=True, slots=True)
+class BankFit:
+    """What one fit of a bank needs, nothing of the calibrator itself (so it can be
+    evaluated in another process): the bank's raw field ``raw`` (N, 3) uT, quiet up
+    ``up`` (N, 3) (NaN rows: moving), times ``t`` (N,) s, gyroscope orientations
+    ``q_gyro`` (N, 4) (NaN: no gyroscope), the filter's up ``up_filter`` (N, 3), the
+    calibration ``in_force`` (None: the raw field), the shared field strength and
+    vertical component in raw units (None: unknown) and the settings."""
+
+    raw: FloatArray
+    up: FloatArray
+    t: FloatArray
+    q_gyro: FloatArray
+    up_filter: FloatArray
+    in_force: MagCalibration | None
+    shared_strength_ut: float | None
+    shared_vertical_ut: float | None
+    settings: BackgroundSettings
+
+
+@dataclass(frozen=True, slots=True)
+class BankEvaluation:
+    """What :func:`evaluate_bank` found: ``current`` the score of the calibration in
+    force (or of the raw field) on the bank; ``candidate`` the best scoring fit the bank
+    allows (None: none could be made), its ``kind`` and ``quality`` on the bank;
+    ``cpu_s`` the thread CPU time the evaluation took, s."""
+
+    current: Quality
+    candidate: MagCalibration | None
+    kind: FitKind
+    quality: Quality | None
+    cpu_s: float
+
+
+def evaluate_bank(bank: BankFit) -> BankEvaluation:
+    """Score the calibration in force on the bank and make the fits the bank allows
+    (module docstring, 1. to 3.); the best scoring one is the candidate. A pure function
+    of ``bank``: the calibrator decides on the adoption."""
+    started = time.thread_time()
+    raw, up, settings = bank.raw, bank.up, bank.settings
+    current = calibration_quality(bank.in_force, raw, up)
+    fits: list[tuple[MagCalibration, FitKind]] = []
+    try:
+        fits.append((fit_magnetometer(
+            raw, min_coverage_percent=settings.min_full_coverage_percent), "full"))
+    except MagCalibrationError:
+        pass
+    if np.all(np.isfinite(bank.q_gyro)):
+        try:
+            fits.append((fit_gyro_aided(raw, bank.up_filter, bank.t, bank.q_gyro,
+                                        settings=settings.gyro), "gyro"))
+        except MagCalibrationError:
+            pass
+    quiet = int(np.count_nonzero(np.all(np.isfinite(up), axis=1)))
+    if (not fits and bank.shared_strength_ut is not None
+            and bank.shared_vertical_ut is not None
+            and quiet >= settings.min_vertical_samples):
+        try:
+            fits.append((fit_hard_iron(
+                raw, up, strength_ut=bank.shared_strength_ut,
+                vertical_ut=bank.shared_vertical_ut,
+                min_observability=settings.min_hard_iron_observability), "hard_iron"))
+        except MagCalibrationError:
+            pass
+    candidate: MagCalibration | None = None
+    kind: FitKind = "full"
+    quality: Quality | None = None
+    for fit, fit_kind in fits:  # the first of the best scoring
+        scored = calibration_quality(fit, raw, up)
+        if quality is None or scored.score_percent < quality.score_percent:
+            candidate, kind, quality = fit, fit_kind, scored
+    return BankEvaluation(current=current, candidate=candidate, kind=kind, quality=quality,
+                          cpu_s=time.thread_time() - started)
+
+
 @dataclass(slots=True)
 class BackgroundMagCalibrator:
     """Collects one node's field samples and adopts background fits (module docstring).
@@ -294,7 +369,11 @@ class BackgroundMagCalibrator:
     _last: FloatArray | None = None
     _last_q: FloatArray | None = None
     _since_fit: int = 0
-    #: thread CPU time spent in the fits :meth:`feed` ran, s (for a budget over nodes)
+    #: how a bank is evaluated: :func:`evaluate_bank` here, or the same function in
+    #: another process (server.services.fit_process.FitProcess.evaluate)
+    evaluate: Callable[[BankFit], BankEvaluation] = evaluate_bank
+    #: CPU time the fits' evaluations took, wherever they ran, s (for a budget over
+    #: nodes)
     fit_cpu_s: float = 0.0
     #: fits :meth:`feed` ran
     fits: int = 0
@@ -359,28 +438,31 @@ class BackgroundMagCalibrator:
             return None
         self._since_fit = 0
         self.fits += 1
-        started = time.thread_time()
-        try:
-            return self.try_fit(t)
-        finally:
-            self.fit_cpu_s += time.thread_time() - started
+        return self.try_fit(t)
 
     def try_fit(self, t: float) -> Adoption | None:
-        """Fit the bank now; adopt and return the fit when clearly better."""
+        """Fit the bank now (:attr:`evaluate`); adopt and return the fit when clearly
+        better."""
         raw, up = self.bank()
         if len(raw) < self.settings.min_samples:
             return None
-        current = None if self.in_force is None else calibration_quality(self.in_force, raw, up)
-        if current is None:
-            current = calibration_quality(None, raw, up)  # the raw field is what is in force
-        candidate, kind = self._candidate(raw, up)
-        if candidate is None:
+        shared = self.shared
+        known = shared is not None and shared.known
+        evaluation = self.evaluate(BankFit(
+            raw=raw, up=up, t=np.array(self._t), q_gyro=np.array(self._q_gyro),
+            up_filter=np.array(self._up_filter), in_force=self.in_force,
+            shared_strength_ut=shared.strength_ut if known and shared is not None else None,
+            shared_vertical_ut=shared.vertical_ut if known and shared is not None else None,
+            settings=self.settings))
+        self.fit_cpu_s += evaluation.cpu_s
+        current = evaluation.current
+        candidate, kind, quality = evaluation.candidate, evaluation.kind, evaluation.quality
+        if candidate is None or quality is None:
             return None
-        quality = calibration_quality(candidate, raw, up)
         upgrade = (self.in_force_is_auto and kind != "hard_iron" and self.in_force is not None
                    and self.in_force.start == "hard_iron")
         reason = adoption_verdict(quality, current, settings=self.settings, upgrade=upgrade)
-        if (kind != "hard_iron" and self.shared is not None
+        if (kind != "hard_iron" and shared is not None
                 and math.isfinite(quality.dip_rms_percent)
                 and quality.score_percent <= self.settings.max_score_percent):
             self._offer_field(candidate, raw, up, quality)
@@ -393,37 +475,6 @@ class BackgroundMagCalibrator:
         self.in_force_is_auto = True
         self.adoptions.append(adoption)
         return adoption
-
-    def _candidate(self, raw: FloatArray, up: FloatArray
-                   ) -> tuple[MagCalibration | None, FitKind]:
-        """The best scoring of the fits the bank allows (None: none could be made)."""
-        fits: list[tuple[MagCalibration, FitKind]] = []
-        try:
-            fits.append((fit_magnetometer(
-                raw, min_coverage_percent=self.settings.min_full_coverage_percent), "full"))
-        except MagCalibrationError:
-            pass
-        q_gyro = np.array(self._q_gyro)
-        if np.all(np.isfinite(q_gyro)):
-            try:
-                fits.append((fit_gyro_aided(raw, np.array(self._up_filter), np.array(self._t),
-                                            q_gyro, settings=self.settings.gyro), "gyro"))
-            except MagCalibrationError:
-                pass
-        shared = self.shared
-        quiet = int(np.count_nonzero(np.all(np.isfinite(up), axis=1)))
-        if (not fits and shared is not None and shared.known
-                and quiet >= self.settings.min_vertical_samples):
-            assert shared.strength_ut is not None and shared.vertical_ut is not None
-            try:
-                fits.append((fit_hard_iron(
-                    raw, up, strength_ut=shared.strength_ut, vertical_ut=shared.vertical_ut,
-                    min_observability=self.settings.min_hard_iron_observability), "hard_iron"))
-            except MagCalibrationError:
-                pass
-        if not fits:
-            return None, "full"
-        return min(fits, key=lambda f: calibration_quality(f[0], raw, up).score_percent)
 
     def _offer_field(self, calibration: MagCalibration, raw: FloatArray, up: FloatArray,
                      quality: Quality) -> None:
