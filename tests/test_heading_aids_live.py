@@ -138,8 +138,9 @@ def test_the_serve_switch_changes_the_live_pipeline(tmp_path, aids: str) -> None
 
 
 def test_the_fits_run_on_their_own_thread_and_give_the_inline_result(tmp_path) -> None:
-    """With its worker started, the service fits off the processing thread: the same
-    adoption as inline (same sample, same fit), handed to ``adopt`` from the worker; the
+    """With its worker started, the service fits off the processing thread (evaluated in
+    the helper process): the same adoption as inline (same sample, same fit), handed to
+    ``adopt`` from the worker; the
     samples still carrying the old calibration meanwhile do not undo it, a wizard's does."""
     import threading
 
@@ -173,6 +174,8 @@ def test_the_fits_run_on_their_own_thread_and_give_the_inline_result(tmp_path) -
         assert service.worker.drain(timeout_s=60.0)
         assert len(adopted) >= 1 and adopted[0][0] == ARM
         assert adopted[0][2] == "heading-aids"  # not the caller's thread
+        # evaluated in the helper process (server/services/fit_process.py)
+        assert service.fit_process.evaluations >= 1 and service.fit_process.failure is None
         first = adopted[0][1]
         assert first.kind == expected.kind
         np.testing.assert_allclose(first.calibration.offset_b, expected.calibration.offset_b)
@@ -187,4 +190,4 @@ def test_the_fits_run_on_their_own_thread_and_give_the_inline_result(tmp_path) -
         assert calibrator.in_force is exact and not calibrator.in_force_is_auto
     finally:
         service.stop()
-    assert not service.worker.running
+    assert not service.worker.running and service.fit_process.pid is None

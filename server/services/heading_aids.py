@@ -51,6 +51,7 @@ from ahrs_mocap.fusion.hinge_heading import (
 from ahrs_mocap.server.links.sample import Sample
 from ahrs_mocap.server.node_pipeline import NodeOutput
 from ahrs_mocap.server.services.fit_budget import FitBudget
+from ahrs_mocap.server.services.fit_process import FitProcess
 from ahrs_mocap.server.services.nodes import NodeState
 from ahrs_mocap.server.services.worker_thread import WorkerThread
 
@@ -93,6 +94,9 @@ class HeadingAidsService:
         #: every background fit put in force: (node, adoption)
         self.adoptions: list[tuple[str, Adoption]] = []
         self.worker = WorkerThread(name="heading-aids")
+        #: the helper process the worker's fits are evaluated in once started (before,
+        #: inline, they run in the calling thread)
+        self.fit_process = FitProcess()
         #: the CPU the fits of all nodes may take together, while the worker runs
         #: (inline, as on recorded input, every fit runs when it is due)
         self.fit_budget = FitBudget()
@@ -102,22 +106,26 @@ class HeadingAidsService:
         self._adopting: dict[str, tuple[tuple[Any, ...], Any]] = {}
 
     def start(self) -> None:
-        """Run the background fits on their own thread from now on."""
+        """Run the background fits on their own thread from now on, evaluated in the
+        helper process (:mod:`server.services.fit_process`)."""
         if self.background:
+            self.fit_process.start()
             self.worker.start()
 
     def stop(self) -> None:
-        """Finish the queued samples' fits, then end the thread (after the processing
-        thread stopped: the batch is the processing thread's own until then)."""
+        """Finish the queued samples' fits, then end the thread and the helper (after
+        the processing thread stopped: the batch is the processing thread's own until
+        then)."""
         self.flush()
         self.worker.stop()
+        self.fit_process.stop()
 
     def calibrator(self, name: str) -> BackgroundMagCalibrator:
         """The node's background calibrator (made at its first sample)."""
         found = self._calibrators.get(name)
         if found is None:
-            found = self._calibrators[name] = BackgroundMagCalibrator(name=name,
-                                                                      shared=self.shared)
+            found = self._calibrators[name] = BackgroundMagCalibrator(
+                name=name, shared=self.shared, evaluate=self.fit_process.evaluate)
         return found
 
     # ------------------------------------------------------------------ samples
