@@ -208,7 +208,7 @@ def run_case(settings: CaseSettings, *, progress: Progress | None = None,
 
         nodes_before = get_json(base, "/api/nodes")
         samplers = {
-            "server": ProcessSampler(server.pid).start(),
+            "server": ProcessSampler(server.pid, with_children=True).start(),
             "simulator": ProcessSampler(simulator.pid).start(),
             "client": ProcessSampler(os.getpid()).start(),
         }

@@ -12,6 +12,7 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass
+from typing import Any
 
 MIB = 1024.0 * 1024.0
 
@@ -36,13 +37,18 @@ class ProcessSampler:
     :class:`ProcessStats`. A process that exits meanwhile keeps its last readings.
     """
 
-    def __init__(self, pid: int, *, interval_s: float = 0.5) -> None:
+    def __init__(self, pid: int, *, interval_s: float = 0.5, with_children: bool = False
+                 ) -> None:
+        """``with_children``: the CPU time of the process's child processes counts too
+        (the server's helpers: a take's writer, the background fits' helper), those
+        running at each reading and those ended and reaped."""
         import psutil
 
         if interval_s <= 0:
             raise ValueError(f"interval_s must be positive, got {interval_s}")
         self.pid = pid
         self.interval_s = interval_s
+        self.with_children = with_children
         self._process = psutil.Process(pid)
         self._no_such_process = psutil.Error
         self._stop = threading.Event()
@@ -65,7 +71,22 @@ class ProcessSampler:
             return None
         self._rss = rss
         self._peak_rss = max(self._peak_rss, rss)
-        return time.monotonic(), times.user + times.system
+        cpu = times.user + times.system
+        if self.with_children:
+            cpu += times.children_user + times.children_system  # ended and reaped
+            for child in self._children():
+                try:
+                    child_times = child.cpu_times()
+                except self._no_such_process:  # ended between the listing and now
+                    continue
+                cpu += child_times.user + child_times.system
+        return time.monotonic(), cpu
+
+    def _children(self) -> list[Any]:
+        try:
+            return list(self._process.children(recursive=True))
+        except self._no_such_process:
+            return []
 
     def start(self) -> ProcessSampler:
         reading = self._read()

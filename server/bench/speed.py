@@ -13,7 +13,8 @@ receiving the first pose that includes it (matched by the node's ``seq`` in the 
 ``nodes``), on CLOCK_MONOTONIC shared by the processes. Reported: p50 / p95 / p99 / max
 latency (ms), frames lost (the server's ``frames_lost`` over the window, and frames
 never included in a received pose within 3 s: a pipeline falling behind), CPU (% of one
-core; mean over the window) and peak RSS (MiB) of the server and of the simulator.
+core; mean over the window; the server's with its helper processes: a take's writer,
+the background fits' helper) and peak RSS (MiB) of the server and of the simulator.
 Cases: ``--cases`` (default 5x100,17x240). ``--find-max`` searches the largest N at 100
 Hz with zero loss and p99 within 20 ms (short runs of ``--search-duration``;
 ``--find-max-criterion loss``: zero loss only), then confirms it with a run of
