@@ -13,7 +13,7 @@ SPIN_S = 0.3  # CPU seconds each child spends
 
 PARENT = textwrap.dedent(f"""
     import subprocess, sys, time
-    assert sys.stdin.readline() == "go\n"  # the samplers have started
+    assert sys.stdin.readline() == "go\\n"  # the samplers have started
     spin = ("import sys, time\\n"
             "while time.process_time() < {SPIN_S}: pass\\n"
             "print('spun', flush=True)\\n"
