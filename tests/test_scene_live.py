@@ -262,6 +262,33 @@ def test_display_loop_draws_only_new_poses(viser_server) -> None:
     assert not scene.display_running
 
 
+def test_display_loop_draws_nothing_while_nobody_watches(viser_server) -> None:
+    """No browser on the scene: no frame; a viewer arriving gets the pose at once, the same
+    pose object included (drawn again after the gap)."""
+    scene = LiveScene(viser_server, FULL_BODY, instrumented=PAPER_NODE_SEGMENTS)
+    pose = SyntheticPerson(FULL_BODY).pose(1.0)
+    watched = threading.Event()
+    asked = {"n": 0}
+
+    def is_watched() -> bool:
+        asked["n"] += 1
+        return watched.is_set()
+
+    scene.start_display_loop(lambda: (pose, None), rate_hz=60, is_watched=is_watched)
+    try:
+        wait_until(lambda: asked["n"] >= 10, timeout_s=20, what="the loop to ask")
+        assert scene.frames_drawn == 0
+        watched.set()
+        wait_until(lambda: scene.frames_drawn == 1, timeout_s=20, what="the first frame")
+        watched.clear()
+        seen = asked["n"]
+        wait_until(lambda: asked["n"] >= seen + 5, timeout_s=20, what="more asks")
+        watched.set()  # the same pose object: drawn again for the viewer who came back
+        wait_until(lambda: scene.frames_drawn == 2, timeout_s=20, what="the frame after")
+    finally:
+        scene.stop_display_loop()
+
+
 # ---- in the browser -----------------------------------------------------------------
 
 

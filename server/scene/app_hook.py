@@ -211,8 +211,10 @@ def _build(app: FastAPI, runtime: Runtime, viser_server: viser.ViserServer,
         )
 
     update_status()
+    # no browser on the scene (a headless capture, the API or LSL only): nothing drawn
     scene.start_display_loop(feed.pose_and_truth, rate_hz=settings.display_rate_hz,
-                             get_node_axes=feed.node_axes)
+                             get_node_axes=feed.node_axes,
+                             is_watched=lambda: bool(viser_server.get_clients()))
     recording = RecordingPanel(viser_server, runtime.recording, order=ORDER_RECORDING)
     replay = ReplayPanel(viser_server, runtime.replay, recording=recording, order=ORDER_REPLAY)
     shown = DisplayedPoseSource(runtime.joint_names, runtime.replay)

@@ -40,15 +40,19 @@ class DisplayLoop:
         return self._thread is not None and self._thread.is_alive()
 
     def start(self, get_pose: PoseSource, *, rate_hz: float = 30.0,
-              get_node_axes: NodeAxesSource | None = None) -> None:
-        """Start the thread (``get_node_axes``: optional node orientations)."""
+              get_node_axes: NodeAxesSource | None = None,
+              is_watched: Callable[[], bool] | None = None) -> None:
+        """Start the thread (``get_node_axes``: optional node orientations;
+        ``is_watched``: whether anybody looks at the scene, asked every frame: while it
+        says no nothing is drawn, and the first frame after is drawn even when the pose
+        did not change)."""
         if not 0.0 < rate_hz <= 240.0:
             raise ValueError(f"rate_hz must be in (0, 240], got {rate_hz}")
         if self.running:
             raise RuntimeError("the display loop is already running")
         self._stop.clear()
         self._thread = threading.Thread(
-            target=self._loop, args=(get_pose, get_node_axes, 1.0 / rate_hz),
+            target=self._loop, args=(get_pose, get_node_axes, is_watched, 1.0 / rate_hz),
             name="live-scene-display", daemon=True,
         )
         self._thread.start()
@@ -61,16 +65,19 @@ class DisplayLoop:
             thread.join(timeout=timeout_s)
 
     def _loop(self, get_pose: PoseSource, get_node_axes: NodeAxesSource | None,
-              period_s: float) -> None:
+              is_watched: Callable[[], bool] | None, period_s: float) -> None:
         last: tuple[object, object] = (None, None)
         next_frame = time.monotonic()
         while not self._stop.is_set():
             try:
-                pose, truth = get_pose()
-                if pose is not None and (pose is not last[0] or truth is not last[1]):
-                    axes = get_node_axes() if get_node_axes is not None else None
-                    self._draw(pose, truth, axes)
-                    last = (pose, truth)
+                if is_watched is not None and not is_watched():
+                    last = (None, None)  # nobody looks: nothing drawn, all of it next time
+                else:
+                    pose, truth = get_pose()
+                    if pose is not None and (pose is not last[0] or truth is not last[1]):
+                        axes = get_node_axes() if get_node_axes is not None else None
+                        self._draw(pose, truth, axes)
+                        last = (pose, truth)
             except Exception:
                 logger.exception("live scene: drawing a frame failed")
             next_frame += period_s

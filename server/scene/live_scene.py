@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -442,11 +442,14 @@ class LiveScene:
         *,
         rate_hz: float = 30.0,
         get_node_axes: NodeAxesSource | None = None,
+        is_watched: Callable[[], bool] | None = None,
     ) -> None:
         """Draw the newest pose ``rate_hz`` times a second in a daemon thread
         (:class:`~server.scene.display_loop.DisplayLoop`: a frame only when ``get_pose()``
-        returns a new pose or truth). Stop with :meth:`stop_display_loop`."""
-        self._display.start(get_pose, rate_hz=rate_hz, get_node_axes=get_node_axes)
+        returns a new pose or truth, and none while ``is_watched()`` says nobody looks).
+        Stop with :meth:`stop_display_loop`."""
+        self._display.start(get_pose, rate_hz=rate_hz, get_node_axes=get_node_axes,
+                            is_watched=is_watched)
 
     def stop_display_loop(self, *, timeout_s: float = 2.0) -> None:
         """Stop the display loop and wait for its thread (no-op when not running)."""
