@@ -40,7 +40,8 @@ def test_digest_feeds_ahead_only_while_asked_and_matches_feeding_at_the_ask() ->
     slices = 1
     while ahead.digest(max_outputs=4):  # 150 outputs, 4 a slice
         slices += 1
-    assert slices == 38 and len(ahead._feed) == 0 and len(at_once._feed) == 150
+    assert slices == 38 and len(ahead._tpose.outputs) == len(ahead._lean.outputs) == 0
+    assert len(at_once._tpose.outputs) == 150 and len(at_once._lean.outputs) == 50
     got, expected = _histories(ahead), _histories(at_once)
     assert [(n, t) for n, t, _ in got] == [(n, t) for n, t, _ in expected]
     for (_, _, q_got), (_, _, q_expected) in zip(got, expected, strict=True):
@@ -49,7 +50,7 @@ def test_digest_feeds_ahead_only_while_asked_and_matches_feeding_at_the_ask() ->
     for output in _outputs(1.5, ASKED_RECENTLY_S + 0.5):
         ahead.append(*output)
     assert ahead.digest(max_outputs=10_000) is False
-    assert len(ahead._feed) == 3 * int((ASKED_RECENTLY_S + 0.5) * 100)
+    assert len(ahead._tpose.outputs) == 3 * int((ASKED_RECENTLY_S + 0.5) * 100)
 
 
 def test_a_fast_node_is_kept_at_most_every_min_interval() -> None:
@@ -61,14 +62,37 @@ def test_a_fast_node_is_kept_at_most_every_min_interval() -> None:
         fast.append(*output)
     for output in _outputs(0.0, 1.0, rate_hz=100.0):
         slow.append(*output)
-    assert len(fast._feed) == 3 * 120 and len(slow._feed) == 3 * 100
-    kept = [t for name, t, _, _ in fast._feed if name == "arm"]
+    assert len(fast._tpose.outputs) == 3 * 120 and len(slow._tpose.outputs) == 3 * 100
+    kept = [t for name, t, _, _ in fast._tpose.outputs if name == "arm"]
     assert len(kept) == 120 and np.allclose(np.diff(kept), 2 / 240.0)
     q = quat.normalize(np.array([1.0, 0.0, 0.0, 0.0]))
     fast.append("arm", 0.5, q, None)  # back in time: kept
     fast.append("arm", 0.503, q, None)  # 3 ms later: not
     fast.append("chest", 238 / 240 + 0.005, q, None)  # 5 ms after the chest's last: not
     fast.append("chest", 1.0, q, None)  # 8.3 ms after it: kept
-    assert [(n, t) for n, t, _, _ in list(fast._feed)[-2:]] == [("arm", 0.5), ("chest", 1.0)]
+    assert [(n, t) for n, t, _, _ in list(fast._tpose.outputs)[-2:]] == [("arm", 0.5),
+                                                                     ("chest", 1.0)]
     tpose, _ = fast.captures()
     assert len(tpose._history["arm"].times) > 0
+
+
+def test_asking_the_lean_feeds_the_trunk_only_and_the_tpose_catches_up_when_asked() -> None:
+    """The check of a capture asks for the lean every 0.2 s: that feeds the trunk nodes'
+    lean capture only; the T-pose capture, asked later, holds what feeding every output
+    at once would have left (its outputs are kept for CAPTURE_FEED_S)."""
+    asked, at_once = CaptureFeed(SEGMENT_OF), CaptureFeed(SEGMENT_OF)
+    for output in _outputs(0.0, 2.0):
+        for feed in (asked, at_once):
+            feed.append(*output)
+        if output[0] == "shank" and round(output[1] * 100) % 20 == 0:
+            asked.lean()  # every 0.2 s
+            while asked.digest(max_outputs=10):
+                pass
+    lean = asked._lean.capture
+    assert set(lean._history) == {"chest"} and len(lean._history["chest"].times) > 0
+    assert len(asked._tpose.capture._history["arm"].times) == 0  # never asked: not fed
+    assert len(asked._tpose.outputs) == 3 * 200
+    got, expected = _histories(asked), _histories(at_once)
+    assert [(n, t) for n, t, _ in got] == [(n, t) for n, t, _ in expected]
+    for (_, _, q_got), (_, _, q_expected) in zip(got, expected, strict=True):
+        np.testing.assert_array_equal(q_got, q_expected)

@@ -253,7 +253,7 @@ class BodyCalibrationService:
         """Per-node stillness of the T-pose window (live wizard feedback)."""
 
         def status() -> TposeStatus:
-            tpose, _ = self._feed.captures()
+            tpose = self._feed.tpose()
             if tpose is None:  # spare nodes only: nothing to hold still (capture refuses)
                 return TposeStatus(ready=False, nodes={}, moving_nodes=[], missing_nodes=[])
             report = tpose.stillness(self._now())
@@ -316,7 +316,7 @@ class BodyCalibrationService:
 
     def tpose_capture(self) -> Any:
         """The T-pose capture, fed up to the newest sample (processing thread)."""
-        tpose, _ = self._feed.captures()
+        tpose = self._feed.tpose()
         if tpose is None:
             raise CalibrationConflict("no node is on a body segment: nothing to calibrate")
         return tpose

@@ -88,7 +88,7 @@ class HeadingSteps:
                 if calibration is None:
                     raise CalibrationConflict("capture the T-pose before the forward lean")
                 try:
-                    lean = body.feed.captures()[1] or body.tpose_capture()
+                    lean = body.feed.lean() or body.tpose_capture()
                     new = lean.capture_forward_pose(body.now(), calibration)
                 except CalibrationRefused as exc:
                     raise CaptureRefused.from_refusal(exc) from exc
@@ -148,7 +148,7 @@ class HeadingSteps:
         if now - self._forward_pose_tried_at < FORWARD_POSE_POLL_S:
             return
         self._forward_pose_tried_at = now
-        _, lean = body.feed.captures()
+        lean = body.feed.lean()
         try:
             new = lean.capture_forward_pose(now, calibration)
         except CalibrationRefused:

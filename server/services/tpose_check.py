@@ -111,7 +111,7 @@ class TposeCheckWatch:
 
     def _look_for_lean(self, check: CalibrationCheck, now: float,
                        calibration: NetworkCalibration) -> None:
-        _, lean = self._body.feed.captures()
+        lean = self._body.feed.lean()
         trunk = [n for n in check.trunk_nodes if lean is not None and n in lean.segment_of]
         if not trunk:  # no trunk node: nothing pitches, the legs and time decide
             check.observe_lean(now, {}, calibration.q_earth_person)
