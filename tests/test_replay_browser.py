@@ -13,11 +13,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from browser_support import (
     changed_fraction,
     chromium_page,
     dismiss_notifications,
+    load_rgb,
     require_chromium,
     save_screenshot,
     serve_in_thread,
@@ -94,6 +96,16 @@ def scrub(page: Any, fraction: float) -> None:
     box = slider.bounding_box()
     assert box is not None
     page.mouse.click(box["x"] + fraction * box["width"], box["y"] + 0.5 * box["height"])
+
+
+def changed_box(png_a: Path, png_b: Path, *, region: tuple[slice, slice]) -> str:
+    """Where two shots differ (rows and columns of the changed pixels within
+    ``region``), for a failure message."""
+    a, b = load_rgb(png_a)[region], load_rgb(png_b)[region]
+    rows, cols = np.nonzero(np.abs(a - b).max(axis=-1) > 24)
+    if len(rows) == 0:
+        return "nowhere"
+    return f"rows {rows.min()}-{rows.max()}, columns {cols.min()}-{cols.max()}"
 
 
 def shot(page: Any, name: str) -> Path:
@@ -193,9 +205,21 @@ def test_scrub_to_the_middle_shows_that_instant(app: ReplayApp, page: Any, tmp_p
                         lambda shot: changed_fraction(middle, shot, region=view) > 0.003,
                         timeout_s=60, what="the skeleton of another instant")
     page.request.post(f"{app.base_url}/api/replay/seek", data={"t": t})
-    wait_for_screenshot(page, "replay_scrubbed_back",
-                        lambda shot: changed_fraction(middle, shot, region=view) < 0.001,
-                        timeout_s=60, what="the skeleton of the middle again")
+    closest: list[tuple[float, str]] = []  # (fraction changed, where) of every shot
+
+    def same_as_middle(shot: Path) -> bool:
+        fraction = changed_fraction(middle, shot, region=view)
+        closest.append((fraction, changed_box(middle, shot, region=view)))
+        return fraction < 0.001
+
+    try:
+        wait_for_screenshot(page, "replay_scrubbed_back", same_as_middle, timeout_s=60,
+                            what="the skeleton of the middle again")
+    except AssertionError as exc:  # say what still differed, and where
+        fraction, box = min(closest)
+        raise AssertionError(f"{exc}; the closest of {len(closest)} shots differed in "
+                             f"{100 * fraction:.2f} % of the view, {box}; the playhead "
+                             f"{replay_state(page, app)['t']:.3f} s (asked {t:.3f})") from None
 
 
 def test_step_speed_and_marks(app: ReplayApp, page: Any) -> None:
