@@ -308,6 +308,42 @@ def test_the_player_shows_frames_while_it_plays(take: SyntheticTake) -> None:
     assert not player.running  # its thread has ended: nothing more is shown
 
 
+def test_the_end_noticed_by_a_state_shows_the_end_frame(take: SyntheticTake) -> None:
+    """The playhead stops at the end of the take inside ``now()``; when a state (the
+    panel's refresh, GET /api/replay) notices it before the thread's next frame, the end
+    frame is shown then: the pose shown is the playhead's, not the tick before (a busy
+    CI run's replay test read the pose of 10.897 s with the playhead at the end, 10.923)."""
+    index = build_index(take.csv_path)
+    shown: list[PoseSnapshot] = []
+    arrived = threading.Event()
+
+    def publish(snapshot: PoseSnapshot) -> None:
+        shown.append(snapshot)
+        arrived.set()
+
+    clock = FakeClock()
+    player = Player(take.id, TakeReader(take.csv_path, index),
+                    TakePose(preset("five_node", height_m=1.75), index.header),
+                    publish=publish, status="complete", note=None, rate_hz=0.2,
+                    clock=clock).start()  # the thread's next frame 5 s (real) away
+    try:
+        duration = player.state().duration_s
+        player.seek(duration - 0.05)
+        arrived.clear()
+        player.play()
+        deadline = time.monotonic() + 20.0
+        while len(shown) < 4:  # start, seek, play, then the thread's first frame
+            assert time.monotonic() < deadline, "the thread showed no frame"
+            arrived.wait(0.5)
+        assert [s.t for s in shown[2:]] == pytest.approx([duration - 0.05] * 2)
+        clock.now += 1.0  # past the end
+        state = player.state()
+        assert state.t == pytest.approx(duration) and not state.playing
+        assert len(shown) == 5 and shown[-1].t == pytest.approx(duration)
+    finally:
+        player.close()
+
+
 def test_the_json_of_a_synthetic_take_says_so(take: SyntheticTake) -> None:
     meta = json.loads(take.csv_path.with_suffix(".json").read_text(encoding="utf-8"))
     assert meta["synthetic"] and meta["status"] == "complete"

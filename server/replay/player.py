@@ -221,10 +221,21 @@ class Player:
 
     # ---- commands ------------------------------------------------------------------
 
+    def _now(self) -> float:
+        """The playhead's time (lock held); when this is where it reaches the end of the
+        play range (a state asked before the thread's next frame), the frame of the end is
+        shown, so the pose shown is the playhead's."""
+        head = self.playhead
+        was_playing = head.playing
+        t = head.now()
+        if was_playing and not head.playing:
+            self._show(t)
+        return t
+
     def state(self) -> ReplayState:
         with self._cond:
             head = self.playhead
-            t = head.now()
+            t = self._now()
             frame = self.reader.frame()
             return ReplayState(
                 recording_id=self.recording_id, duration_s=round(head.duration_s, 6),
@@ -275,7 +286,7 @@ class Player:
         """The joint angles of the ``window_s`` seconds up to the playhead, ``rate_hz``
         samples a second (the plot's history after a seek)."""
         with self._cond:
-            t = self.playhead.now()
+            t = self._now()
             frames = self.reader.frames_between(t - window_s, t, step_s=1.0 / rate_hz)
             take_pose = self.take_pose
             return [JointSample(t=at, joints=take_pose.joints(frame),
