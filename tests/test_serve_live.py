@@ -287,8 +287,10 @@ def test_ws_pose_stalled_reader_gets_newest_and_does_not_slow_others(
 def test_ws_display_rate_sends_the_newest_pose_at_each_tick(
         live: tuple[str, Runtime]) -> None:
     """A display-rate stream (5 Hz here: poses come at about 100 Hz) sends, at each tick,
-    the pose newest then: newer than every pose published before the last message
-    arrived, never one held back from before."""
+    the pose newest then: never older than a pose published before the last message
+    arrived, never one held back from before. (``newest`` is read when the client gets a
+    message; on a busy machine the client reads late and the next tick's message may
+    already carry that same newest pose, hence ``<=``.)"""
     url, runtime = live
 
     async def receive() -> list[tuple[int, int]]:
@@ -301,7 +303,7 @@ def test_ws_display_rate_sends_the_newest_pose_at_each_tick(
 
     got = asyncio.run(receive())
     for (seq, newest), (next_seq, _) in zip(got, got[1:], strict=False):
-        assert seq <= newest < next_seq, got
+        assert seq <= newest <= next_seq and seq < next_seq, got
 
 
 def test_ws_rejects_bad_rate(live: tuple[str, Runtime]) -> None:
