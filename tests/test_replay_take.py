@@ -7,6 +7,7 @@ import json
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -265,7 +266,10 @@ def test_marks_bound_playback() -> None:
     assert head.range == (3.5, 10.0)  # unchanged by the refusals
 
 
-def test_the_player_shows_frames_while_it_plays(take: SyntheticTake) -> None:
+def _started_player(take: SyntheticTake, *, rate_hz: float, **options: Any
+                    ) -> tuple[Player, list[PoseSnapshot], threading.Event]:
+    """A started player of ``take``, the snapshots it publishes, and an event set at
+    each one."""
     index = build_index(take.csv_path)
     shown: list[PoseSnapshot] = []
     arrived = threading.Event()
@@ -276,7 +280,14 @@ def test_the_player_shows_frames_while_it_plays(take: SyntheticTake) -> None:
 
     player = Player(take.id, TakeReader(take.csv_path, index),
                     TakePose(preset("five_node", height_m=1.75), index.header),
-                    publish=publish, status="complete", note=None, rate_hz=50.0).start()
+                    publish=publish, status="complete", note=None, rate_hz=rate_hz,
+                    **options).start()
+    return player, shown, arrived
+
+
+def test_the_player_shows_frames_while_it_plays(take: SyntheticTake) -> None:
+    index = build_index(take.csv_path)
+    player, shown, arrived = _started_player(take, rate_hz=50.0)
     try:
         assert len(shown) == 1 and shown[0].t == 0.0  # the first frame, paused
         state = player.seek(6.0)
@@ -313,19 +324,9 @@ def test_the_end_noticed_by_a_state_shows_the_end_frame(take: SyntheticTake) -> 
     panel's refresh, GET /api/replay) notices it before the thread's next frame, the end
     frame is shown then: the pose shown is the playhead's, not the tick before (a busy
     CI run's replay test read the pose of 10.897 s with the playhead at the end, 10.923)."""
-    index = build_index(take.csv_path)
-    shown: list[PoseSnapshot] = []
-    arrived = threading.Event()
-
-    def publish(snapshot: PoseSnapshot) -> None:
-        shown.append(snapshot)
-        arrived.set()
-
     clock = FakeClock()
-    player = Player(take.id, TakeReader(take.csv_path, index),
-                    TakePose(preset("five_node", height_m=1.75), index.header),
-                    publish=publish, status="complete", note=None, rate_hz=0.2,
-                    clock=clock).start()  # the thread's next frame 5 s (real) away
+    # the thread's next frame 5 s (real) away
+    player, shown, arrived = _started_player(take, rate_hz=0.2, clock=clock)
     try:
         duration = player.state().duration_s
         player.seek(duration - 0.05)
