@@ -447,12 +447,12 @@ class BackgroundMagCalibrator:
         if len(raw) < self.settings.min_samples:
             return None
         shared = self.shared
-        known = shared is not None and shared.known
+        strength, vertical = ((shared.strength_ut, shared.vertical_ut)
+                              if shared is not None and shared.known else (None, None))
         evaluation = self.evaluate(BankFit(
             raw=raw, up=up, t=np.array(self._t), q_gyro=np.array(self._q_gyro),
             up_filter=np.array(self._up_filter), in_force=self.in_force,
-            shared_strength_ut=shared.strength_ut if known and shared is not None else None,
-            shared_vertical_ut=shared.vertical_ut if known and shared is not None else None,
+            shared_strength_ut=strength, shared_vertical_ut=vertical,
             settings=self.settings))
         self.fit_cpu_s += evaluation.cpu_s
         current = evaluation.current
