@@ -7,6 +7,7 @@ import base64
 import faulthandler
 import os
 import socket
+import ssl
 import sys
 import threading
 import time
@@ -25,15 +26,22 @@ class Handshake:
 
 
 def raw_upgrade(port: int, path: str, headers: dict[str, str], *,
-                timeout_s: float = 10.0) -> Handshake:
+                timeout_s: float = 10.0, tls: ssl.SSLContext | None = None) -> Handshake:
     """Send a websocket upgrade with exactly ``headers`` (Host included, so a forged Host
     can be tried) to 127.0.0.1:``port``; return the status and what followed the headers
-    (up to 4 KB, for a refusal's message)."""
+    (up to 4 KB, for a refusal's message).
+
+    ``tls``: speak TLS with this client context (a ``wss://`` upgrade). One thread reads
+    and writes the TLS socket: ``websockets.sync.client`` reads it in a thread of its own
+    while the caller's thread writes the request, and over TLS that lost the server's
+    answer in 6 of 1,300 upgrades on the 2-core machine with a busy core (a 30 s
+    handshake timeout in CI, the server's connection long closed); this way lost none of
+    1,400 (the issue-29 session's note has the runs)."""
     key = base64.b64encode(os.urandom(16)).decode()
     lines = [f"GET {path} HTTP/1.1", "Upgrade: websocket", "Connection: Upgrade",
              f"Sec-WebSocket-Key: {key}", "Sec-WebSocket-Version: 13"]
     lines += [f"{k}: {v}" for k, v in headers.items()]
-    with socket.create_connection(("127.0.0.1", port), timeout=timeout_s) as sock:
+    with _connected(port, timeout_s, tls) as sock:
         sock.sendall(("\r\n".join(lines) + "\r\n\r\n").encode("latin-1"))
         data = b""
         deadline = time.monotonic() + timeout_s
@@ -56,6 +64,17 @@ def raw_upgrade(port: int, path: str, headers: dict[str, str], *,
             pass
     status = int(head.split(b" ", 2)[1]) if head.startswith(b"HTTP/") else 0
     return Handshake(status, body)
+
+
+def _connected(port: int, timeout_s: float, tls: ssl.SSLContext | None) -> socket.socket:
+    sock = socket.create_connection(("127.0.0.1", port), timeout=timeout_s)
+    if tls is None:
+        return sock
+    try:
+        return tls.wrap_socket(sock, server_hostname="127.0.0.1")
+    except BaseException:
+        sock.close()
+        raise
 
 
 #: Deadline of a websocket opening handshake, s. It takes 0.12 to 0.26 s on the 2-core

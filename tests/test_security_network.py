@@ -144,10 +144,11 @@ def test_tls_serves_https_with_a_secure_cookie(tls_files: tuple[Path, Path],
             assert http.get("/api/status").status_code == 200
         with pytest.raises(httpx.HTTPError):
             httpx.get(f"{url}/api/status", verify=True, timeout=10)  # self-signed: untrusted
-        wss = url.replace("https://", "wss://")
-        auth = {"Authorization": f"Bearer {TOKEN}"}
-        assert refused_status(f"{wss}/ws/pose", ssl=context, origin=url,
-                              additional_headers=auth) is None
+        port = int(url.rsplit(":", 1)[1])
+        upgrade = {"Host": f"127.0.0.1:{port}", "Authorization": f"Bearer {TOKEN}"}
+        accepted = raw_upgrade(port, "/ws/pose", {**upgrade, "Origin": url}, tls=context)
+        assert accepted.status == 101
         # the page origin of a wss socket is https://..., not http://...
-        assert refused_status(f"{wss}/ws/pose", ssl=context, additional_headers=auth,
-                              origin=url.replace("https://", "http://")) == 403
+        plain = url.replace("https://", "http://")
+        refused = raw_upgrade(port, "/ws/pose", {**upgrade, "Origin": plain}, tls=context)
+        assert refused.status == 403 and b"origin" in refused.body
