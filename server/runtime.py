@@ -311,7 +311,7 @@ class Runtime:
     def _after_batch(self, backlog: bool) -> None:
         # the pose first: the watches below wait, no sample's pose does
         self.poses.publish_if_due(backlog=backlog)
-        self.heading_aids.flush()
+        self.heading_aids.hand_off(time.monotonic())
         self.body_calibration.heading.watch_forward_lean()
         self.body_calibration.check.watch()
 

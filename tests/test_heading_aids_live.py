@@ -14,6 +14,7 @@ from ahrs_mocap.fusion.magcal import MagCalibration
 from ahrs_mocap.server.bench.joints import NodeRecording, simulate_recordings
 from ahrs_mocap.server.links.sample import Sample
 from ahrs_mocap.server.runtime import Runtime
+from ahrs_mocap.server.services.heading_aids import HAND_OFF_INTERVAL_S
 from ahrs_mocap.server.settings import load_settings
 from ahrs_mocap.server.simulation.network import Simulation
 from ahrs_mocap.server.simulation.settings import SimulationSettings
@@ -166,10 +167,13 @@ def test_the_fits_run_on_their_own_thread_and_give_the_inline_result(tmp_path) -
         base = time.monotonic()
         samples = [Sample(host_time=base + float(rec.t[k]), gyr=rec.gyr[k], acc=rec.acc[k],
                           mag=rec.mag[k]) for k in range(len(rec.t))]
-        for k, sample in enumerate(samples):  # the adoption never reaches this pipeline
+        for sample in samples:  # the adoption never reaches this pipeline
             service.take_sample(node, sample, runtime.nodes.process(node, sample))
-            if k % 5 == 4:
-                service.flush()  # the runtime flushes after each batch
+            service.hand_off(sample.host_time)  # the runtime does after each batch
+        # one job per HAND_OFF_INTERVAL_S of samples, not one per batch
+        span_s = samples[-1].host_time - samples[0].host_time
+        assert service.worker.submitted <= span_s / HAND_OFF_INTERVAL_S + 1
+        assert service.worker.submitted >= 0.5 * span_s / HAND_OFF_INTERVAL_S
         service.flush()
         assert service.worker.drain(timeout_s=60.0)
         assert len(adopted) >= 1 and adopted[0][0] == ARM

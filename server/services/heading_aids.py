@@ -17,10 +17,11 @@ correction of the pose.
 Each node's raw field of the last RAW_WINDOW_S is kept for the captures (their still
 moments). Units: uT, m/s^2, rad/s, host s.
 
-Threads: the processing thread hands the samples of each batch (:meth:`flush`) to the
-background calibrators through a :class:`~server.services.worker_thread.WorkerThread`
-(``heading-aids``): their cost (a few tens of microseconds a sample, a fit of
-milliseconds to tens of milliseconds every 100 banked samples) never delays a pose, and
+Threads: the processing thread hands the samples it took to the background calibrators
+through a :class:`~server.services.worker_thread.WorkerThread` (``heading-aids``), at
+most every HAND_OFF_INTERVAL_S (:meth:`hand_off`): their cost (a few tens of
+microseconds a sample, a fit of milliseconds to tens of milliseconds every 100 banked
+samples) never delays a pose, and
 all nodes' fits together keep within a CPU budget there
 (:class:`~server.services.fit_budget.FitBudget`: 15 % of a core; a fit over it waits for
 a later sample). An adoption comes back to the processing thread through ``adopt`` (the
@@ -61,6 +62,11 @@ log = logging.getLogger(__name__)
 RAW_WINDOW_S = 0.5
 #: How often a segment's magnetometer trust (for the hinge correction) is computed, s.
 TRUST_REFRESH_S = 0.1
+#: Shortest interval between two hand-offs of samples to the worker, s. Handing them
+#: after every processing batch woke the worker some 240 times a second at 17 x 240 Hz,
+#: each wake-up a switch of the GIL in the middle of the pipeline's work; nothing waits
+#: for the fits (a fit is due every 100 banked samples, an adoption comes 20 ms later).
+HAND_OFF_INTERVAL_S = 0.02
 
 
 class HeadingAidsService:
@@ -101,6 +107,7 @@ class HeadingAidsService:
         #: (inline, as on recorded input, every fit runs when it is due)
         self.fit_budget = FitBudget()
         self._batch: list[tuple[Any, ...]] = []  # samples for the worker's next job
+        self._handed_at = float("-inf")  # processing thread's clock at the last hand-off, s
         #: node -> (the calibrations in force before its adoption, the adopted one):
         #: samples still carry one of the first until the adoption reaches the pipeline
         self._adopting: dict[str, tuple[tuple[Any, ...], Any]] = {}
@@ -149,10 +156,18 @@ class HeadingAidsService:
             return
         self._batch.append(job)
 
+    def hand_off(self, now: float) -> None:
+        """After a processing batch at ``now`` (s, monotonic): hand the samples taken
+        since the last hand-off to the worker, unless it had some within the last
+        HAND_OFF_INTERVAL_S (processing thread: one wake-up of the worker per interval,
+        not per batch or per sample)."""
+        if self._batch and now - self._handed_at >= HAND_OFF_INTERVAL_S:
+            self._handed_at = now
+            self.flush()
+
     def flush(self) -> None:
-        """Hand the samples taken since the last flush to the worker in one job
-        (processing thread, after each batch: one wake-up of the worker per batch, not
-        per sample)."""
+        """Hand the samples taken since the last hand-off to the worker in one job, now
+        (processing thread)."""
         if self._batch:
             batch, self._batch = self._batch, []
             self.worker.submit(self._feed_batch, batch)

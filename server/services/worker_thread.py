@@ -45,6 +45,11 @@ class WorkerThread:
         return self._thread is not None and self._thread.is_alive()
 
     @property
+    def submitted(self) -> int:
+        """Jobs handed to the thread so far (not counting those run at once or dropped)."""
+        return self._submitted
+
+    @property
     def backlog(self) -> int:
         """Jobs submitted to the thread and not yet run."""
         return self._submitted - self._done
