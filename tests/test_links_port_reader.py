@@ -11,7 +11,9 @@ import pytest
 import serial
 from polling import wait_for
 
+from ahrs_mocap.server.links import transport
 from ahrs_mocap.server.links.port_reader import PortReader, PortSilent
+from ahrs_mocap.server.links.transport import NodeLink
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "openpty"), reason="needs pseudo-terminals")
 
@@ -157,3 +159,37 @@ def test_close_stops_the_thread_and_a_new_registration_starts_another(ptys: list
     reader.unregister(again)
     reader.close()
     assert running() == []
+
+
+def _link_threads(name: str) -> list[threading.Thread]:
+    return [t for t in threading.enumerate() if t.name == f"node-link-{name}" and t.is_alive()]
+
+
+@pytest.mark.parametrize("how", ["stop", "vanish"])
+def test_a_link_on_the_reader_sleeps_until_stopped_or_failed(
+        how: str, reader: PortReader, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The link's thread has no timer to wake on (transport.STOP_CHECK_S made a minute
+    here): stop() and a failed port wake it at once."""
+    monkeypatch.setattr(transport, "STOP_CHECK_S", 60.0)
+    master, slave = os.openpty()
+    name = f"sleeper-{how}"
+    link = NodeLink(name=name, url=os.ttyname(slave), port_reader=reader,
+                    identify_on_connect=False, silence_timeout_s=30.0,
+                    reconnect_backoff_s=(0.1, 0.2))
+    try:
+        link.start()
+        assert wait_for(lambda: link.connected, timeout_s=10.0)
+        assert len(_link_threads(name)) == 1
+        if how == "stop":
+            link.stop(timeout_s=10.0)
+            assert _link_threads(name) == []
+        else:  # the device goes away: its registration fails, the link notices
+            os.close(slave)
+            os.close(master)
+            slave = master = -1
+            assert wait_for(lambda: not link.connected and link.last_error, timeout_s=10.0)
+    finally:
+        link.stop(timeout_s=10.0)
+        for fd in (master, slave):
+            if fd >= 0:
+                os.close(fd)

@@ -108,11 +108,17 @@ class PortReader:
     # ------------------------------------------------------------------ callers' side
 
     def register(self, port: Any, *, receive: Callable[[bytes, float], None],
-                 expects_data: Callable[[], bool], silence_timeout_s: float) -> Registration:
-        """Start reading ``port`` (it must have ``fileno()``); returns once it is read."""
+                 expects_data: Callable[[], bool], silence_timeout_s: float,
+                 done: threading.Event | None = None) -> Registration:
+        """Start reading ``port`` (it must have ``fileno()``); returns once it is read.
+
+        ``done``: the event set when the port fails or the reader closes (one of the
+        caller's own, which it may also set to wake its wait: a link stopping); a new
+        one by default."""
         registration = Registration(
             fd=int(port.fileno()), read=_read_function(port), receive=receive,
-            expects_data=expects_data, silence_timeout_s=float(silence_timeout_s))
+            expects_data=expects_data, silence_timeout_s=float(silence_timeout_s),
+            _done=done if done is not None else threading.Event())
         self._request("add", registration)
         return registration
 

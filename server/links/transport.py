@@ -69,6 +69,9 @@ log = logging.getLogger(__name__)
 
 #: Length of the window over which the sample rate is measured, seconds.
 RATE_WINDOW_S = 0.5
+#: Longest sleep of a link's thread between two looks at its stop flag while the shared
+#: port reader reads its port, s (stop() wakes it at once; this only bounds a lost wake)
+STOP_CHECK_S = 1.0
 
 _Silent = PortSilent
 
@@ -138,6 +141,10 @@ class NodeLink:
         self._parser = self.spec.make_parser()
         self._carried = ParserCounters()  # counters of parsers replaced at reconnection
         self._stop = threading.Event()
+        #: set by stop() and, on the shared port reader, when the port fails: the link's
+        #: thread sleeps on it without waking on a timer (64 links polling their stop
+        #: flag ten times a second were 1,600 GIL switches a second)
+        self._wake = threading.Event()
         self._thread: threading.Thread | None = None
         self._port: Any = None
         self._port_lock = threading.Lock()
@@ -174,6 +181,7 @@ class NodeLink:
     def stop(self, timeout_s: float = 2.0) -> None:
         """Stop the reader and close the port."""
         self._stop.set()
+        self._wake.set()
         port = self._port
         if port is not None and hasattr(port, "cancel_read"):
             with contextlib.suppress(Exception):
@@ -416,15 +424,19 @@ class NodeLink:
     def _read_on_port_reader(self, port: Any) -> None:
         """Have the shared reader read ``port``; sleep until it fails or the link stops."""
         reader = self._port_reader or shared_port_reader()
+        wake = self._wake = threading.Event()
+        if self._stop.is_set():  # stopped before the new event was in place
+            return
         registration = reader.register(
             port, receive=self._receive, expects_data=lambda: self.expect_data,
-            silence_timeout_s=self.silence_timeout_s)
+            silence_timeout_s=self.silence_timeout_s, done=wake)
         try:
-            while not self._stop.is_set():
-                if registration.wait(0.1):
-                    if registration.error is not None:
-                        raise registration.error
-                    return
+            # woken by the port failing, the reader closing or stop(); the timeout only
+            # bounds a wake-up that could ever be missed
+            while not wake.wait(STOP_CHECK_S) and not self._stop.is_set():
+                pass
+            if not self._stop.is_set() and registration.error is not None:
+                raise registration.error
         finally:
             reader.unregister(registration)
 
