@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 from typing import Any
 
 import numpy as np
@@ -26,6 +27,7 @@ from ahrs_mocap.fusion import quaternion as quat
 from ahrs_mocap.fusion.body import PAPER_NODE_SEGMENTS, preset
 from ahrs_mocap.fusion.pose import solve_pose
 from ahrs_mocap.fusion.synthetic_motion import SyntheticPerson
+from ahrs_mocap.server.scene.display_loop import UNWATCHED_POLL_S
 from ahrs_mocap.server.scene.live_scene import LiveScene
 from ahrs_mocap.server.scene.scene_framing import rest_pose_of
 from ahrs_mocap.server.scene.skeleton_meshes import (
@@ -276,7 +278,11 @@ def test_display_loop_draws_nothing_while_nobody_watches(viser_server) -> None:
 
     scene.start_display_loop(lambda: (pose, None), rate_hz=60, is_watched=is_watched)
     try:
-        wait_until(lambda: asked["n"] >= 10, timeout_s=20, what="the loop to ask")
+        wait_until(lambda: asked["n"] >= 1, timeout_s=20, what="the loop to ask")
+        first, started = asked["n"], time.monotonic()
+        wait_until(lambda: asked["n"] >= first + 5, timeout_s=20, what="more asks")
+        # while nobody looks it asks every UNWATCHED_POLL_S, not at the 60 Hz frame rate
+        assert (asked["n"] - first) / (time.monotonic() - started) <= 1.5 / UNWATCHED_POLL_S
         assert scene.frames_drawn == 0
         watched.set()
         wait_until(lambda: scene.frames_drawn == 1, timeout_s=20, what="the first frame")

@@ -23,6 +23,10 @@ PoseSource = Callable[[], tuple[BodyPoseLike | None, BodyPoseLike | None]]
 NodeAxesSource = Callable[[], Mapping[str, FloatArray] | None]
 #: ``draw(pose, truth, node_axes)``: one frame.
 Draw = Callable[[Any, Any, Any], None]
+#: How often the loop asks whether anybody looks while nobody does, s: a viewer who
+#: arrives sees the pose within this, and a headless capture is not woken 60 times a
+#: second for nothing (every wake-up is a switch of the GIL away from the pipeline).
+UNWATCHED_POLL_S = 0.2
 
 
 class DisplayLoop:
@@ -72,6 +76,9 @@ class DisplayLoop:
             try:
                 if is_watched is not None and not is_watched():
                     last = (None, None)  # nobody looks: nothing drawn, all of it next time
+                    self._stop.wait(UNWATCHED_POLL_S)
+                    next_frame = time.monotonic()
+                    continue
                 else:
                     pose, truth = get_pose()
                     if pose is not None and (pose is not last[0] or truth is not last[1]):
