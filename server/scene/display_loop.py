@@ -79,12 +79,11 @@ class DisplayLoop:
                     self._stop.wait(UNWATCHED_POLL_S)
                     next_frame = time.monotonic()
                     continue
-                else:
-                    pose, truth = get_pose()
-                    if pose is not None and (pose is not last[0] or truth is not last[1]):
-                        axes = get_node_axes() if get_node_axes is not None else None
-                        self._draw(pose, truth, axes)
-                        last = (pose, truth)
+                pose, truth = get_pose()
+                if pose is not None and (pose is not last[0] or truth is not last[1]):
+                    axes = get_node_axes() if get_node_axes is not None else None
+                    self._draw(pose, truth, axes)
+                    last = (pose, truth)
             except Exception:
                 logger.exception("live scene: drawing a frame failed")
             next_frame += period_s
