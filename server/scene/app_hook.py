@@ -20,8 +20,6 @@ panel and the wizards at ``/`` of the app's origin.
 from __future__ import annotations
 
 import logging
-import threading
-import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -33,6 +31,7 @@ from ahrs_mocap.server.scene.joint_plot import JointPlot
 from ahrs_mocap.server.scene.live_scene import LiveScene
 from ahrs_mocap.server.scene.node_panel import NodePanel
 from ahrs_mocap.server.scene.outputs_panel import OutputsPanel
+from ahrs_mocap.server.scene.periodic_jobs import PeriodicJob, PeriodicJobs
 from ahrs_mocap.server.scene.preview_pose import PreviewPose
 from ahrs_mocap.server.scene.recording_panel import RecordingPanel, format_count, format_duration
 from ahrs_mocap.server.scene.replay_panel import DisplayedPoseSource, ReplayPanel, replay_status
@@ -115,41 +114,6 @@ class PoseFeed:
         return out
 
 
-class PeriodicJobs:
-    """One daemon thread running jobs each at its own period; a failing job is logged
-    and runs again next time."""
-
-    def __init__(self, jobs: list[tuple[float, Callable[[], Any]]], *, name: str) -> None:
-        for period_s, _ in jobs:
-            if period_s <= 0:
-                raise ValueError(f"job periods must be > 0 s, got {period_s}")
-        self._jobs = jobs
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
-
-    def start(self) -> None:
-        self._thread.start()
-
-    def _run(self) -> None:
-        due = [time.monotonic()] * len(self._jobs)
-        tick = min(period for period, _ in self._jobs)
-        while not self._stop.wait(tick):
-            now = time.monotonic()
-            for i, (period, job) in enumerate(self._jobs):
-                if now < due[i]:
-                    continue
-                due[i] = max(due[i] + period, now)
-                try:
-                    job()
-                except Exception:
-                    log.exception("scene refresh job %s failed", getattr(job, "__name__", job))
-
-    def stop(self, *, timeout_s: float = 2.0) -> None:
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=timeout_s)
-
-
 def recording_text(store: RecordingStore) -> str | None:
     """The status line's recording part: ``0:12 · 6 012 samples``, None when off."""
     active = store.active
@@ -211,10 +175,12 @@ def _build(app: FastAPI, runtime: Runtime, viser_server: viser.ViserServer,
         )
 
     update_status()
+    def watched() -> bool:
+        return bool(viser_server.get_clients())
+
     # no browser on the scene (a headless capture, the API or LSL only): nothing drawn
     scene.start_display_loop(feed.pose_and_truth, rate_hz=settings.display_rate_hz,
-                             get_node_axes=feed.node_axes,
-                             is_watched=lambda: bool(viser_server.get_clients()))
+                             get_node_axes=feed.node_axes, is_watched=watched)
     recording = RecordingPanel(viser_server, runtime.recording, order=ORDER_RECORDING)
     replay = ReplayPanel(viser_server, runtime.replay, recording=recording, order=ORDER_REPLAY)
     shown = DisplayedPoseSource(runtime.joint_names, runtime.replay)
@@ -234,12 +200,14 @@ def _build(app: FastAPI, runtime: Runtime, viser_server: viser.ViserServer,
         recording.refresh()
         outputs.refresh()
 
+    # the plot keeps sampling the joint angles with nobody watching (its history is what
+    # a browser arriving sees); the rest only updates what a browser shows
     jobs = PeriodicJobs([
-        (1.0 / settings.panel_rate_hz, refresh_panel),
-        (1.0 / settings.plot_sample_hz, plot.sample),
-        (1.0 / settings.plot_push_hz, plot.push),
-        (1.0 / settings.replay_panel_hz, replay.refresh),
-    ], name="scene-panel-refresh")
+        PeriodicJob(1.0 / settings.panel_rate_hz, refresh_panel, viewers_only=True),
+        PeriodicJob(1.0 / settings.plot_sample_hz, plot.sample),
+        PeriodicJob(1.0 / settings.plot_push_hz, plot.push, viewers_only=True),
+        PeriodicJob(1.0 / settings.replay_panel_hz, replay.refresh, viewers_only=True),
+    ], name="scene-panel-refresh", is_watched=watched)
     jobs.start()
 
     def close() -> None:
