@@ -20,7 +20,7 @@ def _outputs(start_s: float, seconds: float, rate_hz: float = 100.0):
 
 
 def _histories(feed: CaptureFeed) -> list[tuple[str, list[float], np.ndarray]]:
-    tpose, lean = feed.captures()
+    tpose, lean = feed.tpose(), feed.lean()
     out = []
     for capture in (tpose, lean):
         for node, history in sorted(capture._history.items()):
@@ -33,7 +33,7 @@ def test_digest_feeds_ahead_only_while_asked_and_matches_feeding_at_the_ask() ->
     for feed in (ahead, at_once):
         for output in _outputs(0.0, 1.0):
             feed.append(*output)
-        feed.captures()  # asked: feeding ahead starts
+        feed.tpose(), feed.lean()  # asked: feeding ahead starts
     for output in _outputs(1.0, 0.5):
         for feed in (ahead, at_once):
             feed.append(*output)
@@ -72,7 +72,7 @@ def test_a_fast_node_is_kept_at_most_every_min_interval() -> None:
     fast.append("chest", 1.0, q, None)  # 8.3 ms after it: kept
     assert [(n, t) for n, t, _, _ in list(fast._tpose.outputs)[-2:]] == [("arm", 0.5),
                                                                      ("chest", 1.0)]
-    tpose, _ = fast.captures()
+    tpose = fast.tpose()
     assert len(tpose._history["arm"].times) > 0
 
 

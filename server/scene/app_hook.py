@@ -175,6 +175,7 @@ def _build(app: FastAPI, runtime: Runtime, viser_server: viser.ViserServer,
         )
 
     update_status()
+
     def watched() -> bool:
         return bool(viser_server.get_clients())
 

@@ -47,9 +47,9 @@ class DisplayLoop:
               get_node_axes: NodeAxesSource | None = None,
               is_watched: Callable[[], bool] | None = None) -> None:
         """Start the thread (``get_node_axes``: optional node orientations;
-        ``is_watched``: whether anybody looks at the scene, asked every frame: while it
-        says no nothing is drawn, and the first frame after is drawn even when the pose
-        did not change)."""
+        ``is_watched``: whether anybody looks at the scene, asked every frame, and every
+        UNWATCHED_POLL_S while it says no: then nothing is drawn, and the first frame after
+        is drawn even when the pose did not change)."""
         if not 0.0 < rate_hz <= 240.0:
             raise ValueError(f"rate_hz must be in (0, 240], got {rate_hz}")
         if self.running:

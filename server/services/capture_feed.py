@@ -118,10 +118,6 @@ class CaptureFeed:
         """The forward-lean capture (None: no node on the trunk), fed likewise."""
         return None if self._lean is None else self._lean.ask()
 
-    def captures(self) -> tuple[Any, Any]:
-        """:meth:`tpose` and :meth:`lean`."""
-        return self.tpose(), self.lean()
-
     def digest(self, *, max_outputs: int) -> bool:
         """Feed up to ``max_outputs`` kept outputs to each capture asked within
         ASKED_RECENTLY_S, ahead of its next ask (processing thread, when no sample

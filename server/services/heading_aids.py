@@ -23,9 +23,9 @@ most every HAND_OFF_INTERVAL_S (:meth:`hand_off`): their cost (a few tens of
 microseconds a sample, a fit of milliseconds to tens of milliseconds every 100 banked
 samples) never delays a pose, and all nodes' fits together keep within a CPU budget
 there (:class:`~server.services.fit_budget.FitBudget`: 15 % of a core; a fit over it
-waits for a later sample). An adoption comes back to the processing thread through ``adopt`` (the
-runtime posts it to the pipeline). Until :meth:`start` the work is done inline, on the
-caller's thread.
+waits for a later sample). An adoption comes back to the processing thread through
+``adopt`` (the runtime posts it to the pipeline). Until :meth:`start` the work is done
+inline, on the caller's thread.
 """
 
 from __future__ import annotations
