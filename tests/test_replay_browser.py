@@ -34,9 +34,14 @@ from wizards_support import fold_folder
 from ahrs_mocap.server.api.app import create_app
 from ahrs_mocap.server.runtime import Runtime
 from ahrs_mocap.server.scene.app_hook import attach_scene
+from ahrs_mocap.server.scene.live_scene import LiveScene
 from ahrs_mocap.server.settings import ServeSettings
 
 pytestmark = pytest.mark.browser
+
+#: Two shots of the view are of the same skeleton when less than this fraction of it
+#: changed (software rendering of a still scene is not always the same to the pixel).
+SAME_VIEW = 0.001
 
 #: Samples to record at least (five nodes at 100 Hz: about three seconds).
 TAKE_ROWS = 1500
@@ -46,6 +51,7 @@ TAKE_ROWS = 1500
 class ReplayApp:
     base_url: str
     runtime: Runtime
+    scene: LiveScene
     take_id: str = ""
 
 
@@ -53,9 +59,10 @@ class ReplayApp:
 def app(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ReplayApp]:
     require_chromium()
     runtime = Runtime(ServeSettings(data_dir=tmp_path_factory.mktemp("replay-browser")))
-    with serve_in_thread(create_app(runtime, attach=[attach_scene])) as base_url:
+    served = create_app(runtime, attach=[attach_scene])
+    with serve_in_thread(served) as base_url:
         capture_tpose(runtime)  # joint angles and segment orientations in the take
-        yield ReplayApp(base_url=base_url, runtime=runtime)
+        yield ReplayApp(base_url=base_url, runtime=runtime, scene=served.state.scene)
     assert not runtime.running
 
 
@@ -112,6 +119,30 @@ def shot(page: Any, name: str) -> Path:
     """A screenshot with the pointer off the panel (no hint shown)."""
     page.mouse.move(5, 5)
     return save_screenshot(page, name)
+
+
+def settled_shot(page: Any, app: ReplayApp, q_person: dict[str, np.ndarray], name: str,
+                 *, region: tuple[slice, slice]) -> Path:
+    """A shot of the skeleton of ``q_person`` ({segment: q}): once the scene has drawn
+    that pose, the first shot of the view that is the same as the shot before it (the
+    browser has shown the frame the server sent)."""
+
+    def drawn() -> bool:
+        pose = app.scene.last_drawn
+        return pose is not None and all(
+            same_rotation(pose.segments[segment].q_person, q) for segment, q in q_person.items())
+
+    wait_until(drawn, timeout_s=30, what="the scene to draw the pose")
+    previous = [shot(page, name).read_bytes()]
+
+    def same_as_before(path: Path) -> bool:
+        now = path.read_bytes()
+        same = changed_fraction(previous[0], now, region=region) < SAME_VIEW
+        previous[0] = now
+        return same
+
+    return wait_for_screenshot(page, name, same_as_before, timeout_s=60,
+                               what="the view to settle")
 
 
 def test_record_a_take_and_replay_it_from_the_panel(app: ReplayApp, page: Any) -> None:
@@ -199,7 +230,7 @@ def test_scrub_to_the_middle_shows_that_instant(app: ReplayApp, page: Any, tmp_p
     dismiss_notifications(page)
     wait_until(lambda: page.get_by_text(f"Replay {app.take_id}").count() > 0, timeout_s=30,
                what="the status line")
-    middle = shot(page, "replay_scrubbed_middle")
+    middle = settled_shot(page, app, q_recorded, "replay_scrubbed_middle", region=view)
     page.request.post(f"{app.base_url}/api/replay/seek", data={"t": 0.1 * duration})
     wait_for_screenshot(page, "replay_scrubbed_early",
                         lambda shot: changed_fraction(middle, shot, region=view) > 0.003,
@@ -210,7 +241,7 @@ def test_scrub_to_the_middle_shows_that_instant(app: ReplayApp, page: Any, tmp_p
     def same_as_middle(shot: Path) -> bool:
         fraction = changed_fraction(middle, shot, region=view)
         closest.append((fraction, changed_box(middle, shot, region=view)))
-        return fraction < 0.001
+        return fraction < SAME_VIEW
 
     try:
         wait_for_screenshot(page, "replay_scrubbed_back", same_as_middle, timeout_s=60,

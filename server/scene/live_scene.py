@@ -134,6 +134,8 @@ class LiveScene:
             self.shapes,
         )
         self.frames_drawn = 0
+        #: The pose of the last frame drawn (None before the first).
+        self.last_drawn: BodyPoseLike | None = None
         self._show_ghost = show_ghost
         self._show_node_axes = show_node_axes
         self._display = DisplayLoop(
@@ -416,6 +418,7 @@ class LiveScene:
             if node_axes:
                 self._draw_node_axes(node_axes, q, p)
             self.frames_drawn += 1
+            self.last_drawn = pose
 
     def _draw_node_axes(
         self, node_axes: Mapping[str, FloatArray], q: FloatArray, p: FloatArray
