@@ -212,14 +212,17 @@ def test_3_a_wrong_tpose_is_refused_with_its_reason(session: Session, page: Any)
 
 #: Phases of the routine in which no second is still (from the arm raises to the squat).
 CONTINUOUS_MOTION = ("arm_raise", "elbow_flexion", "forearm_rotation", "trunk_rotation")
+#: The reset's wait (10 s) starts in the first of them: at least 19 s of motion follow
+#: (a busy machine may show the refusal seconds after the wait).
+MOTION_START = CONTINUOUS_MOTION[0]
 
 
 def test_3b_heading_reset_waits_refuses_while_moving_then_taken_when_still(
         session: Session, page: Any) -> None:
     before = session.calibration()["body"]
-    wait_until(lambda: session.phase() in CONTINUOUS_MOTION
+    wait_until(lambda: session.phase() == MOTION_START
                and session.runtime.body_calibration.tpose_status().moving_nodes,
-               timeout_s=60, what="the subject moving")
+               timeout_s=120, what=f"the subject moving in {MOTION_START}")
     click(page, "Reset heading")
     see(page, "Heading reset: face the new forward and hold still", timeout_s=30)
     see(page, "Heading reset refused", timeout_s=60)  # after the wait (10 s)
