@@ -249,6 +249,15 @@ def test_3b_heading_reset_waits_refuses_while_moving_then_taken_when_still(
 # ------------------------------------------------------------------------------ 4. magnetometer
 
 
+#: The page's text and whether its Fit button is disabled, read at one instant.
+EARLY_LOOK = """() => {
+    const fit = [...document.querySelectorAll('button')].find(
+        b => b.innerText.trim() === 'Fit');
+    return [document.body.innerText,
+            fit !== undefined && (fit.disabled || fit.getAttribute('aria-disabled') === 'true')];
+}"""
+
+
 def test_4_magnetometer_wizard_early_fit_then_fit_accept_close(session: Session,
                                                                page: Any) -> None:
     runtime = session.runtime
@@ -258,12 +267,17 @@ def test_4_magnetometer_wizard_early_fit_then_fit_accept_close(session: Session,
     click(page, "Start collecting")
     node = next(n for n in runtime.nodes.names() if session.sim.in_hand(n))
     # too early for a fit: the button waits for the target and says so in plain words
-    see(page, "Turn it more", timeout_s=30)
-    status = runtime.magnetometer.status(node)
-    if status.coverage_percent < 60.0:
-        assert page.get_by_role("button", name="Fit", exact=True).is_disabled()
-    text = page.evaluate("() => document.body.innerText")
-    assert re.search(r"Turn it more: \d+ % of 60 %", text), text
+    # (one look at the page: the words and the button of the same refresh, however fast
+    # the coverage grows on a busy machine)
+    early: list[tuple[str, bool]] = []
+
+    def too_early() -> bool:
+        text, fit_disabled = page.evaluate(EARLY_LOOK)
+        early[:] = [(text, fit_disabled)]
+        return re.search(r"Turn it more: \d+ % of 60 %", text) is not None
+
+    wait_until(too_early, timeout_s=30, what='"Turn it more: N % of 60 %"')
+    assert early[0][1], "Fit is offered before the coverage target"
     sphere = session.wizards.mag._root
     assert sphere.visible  # the sphere of directions, in the scene
     see(page, "Enough directions", timeout_s=60)

@@ -20,6 +20,7 @@ import numpy as np
 
 from ahrs_mocap.server.scene.mag_wizard_flow import (
     MagFitReport,
+    MagProgress,
     MagStep,
     MagWizardFlow,
     MagWizardSettings,
@@ -211,11 +212,9 @@ class MagWizardPanel:
             self.progress.color = "green" if progress.target_reached else "blue"
             self.progress.animated = collecting
             self.progress_text.visible = counting
-            self.progress_text.content = self._progress_markdown(
-                progress.samples, progress.coverage_percent
-            )
+            self.progress_text.content = self._progress_markdown(progress)
             self.fit_button.visible = step in (MagStep.IDLE, MagStep.COLLECTING)
-            self.fit_button.disabled = not flow.can_fit
+            self.fit_button.disabled = not flow.can_fit_at(progress)
             self.fit_button.color = "green" if progress.target_reached else None
             self.result.visible = bool(
                 step in (MagStep.FITTED, MagStep.FIT_FAILED, MagStep.ACCEPTED) or flow.message
@@ -237,14 +236,14 @@ class MagWizardPanel:
             if active:
                 self._draw_samples()
 
-    def _progress_markdown(self, samples: int, coverage: float) -> str:
-        target = self.flow.settings.coverage_target_percent
+    def _progress_markdown(self, progress: MagProgress) -> str:
+        coverage, target = progress.coverage_percent, progress.target_percent
         lines = [
             f"**Coverage {coverage:.0f} %** of the 100 directions (target {target:.0f} %)"
-            f" · **{samples}** samples"
+            f" · **{progress.samples}** samples"
         ]
         if self.flow.step == MagStep.COLLECTING:
-            if coverage >= target:
+            if progress.target_reached:
                 lines.append("Enough directions: press **Fit** (or keep turning for a better fit).")
             else:
                 lines.append(f"Turn it more: **{coverage:.0f} % of {target:.0f} %**. Keep "

@@ -233,10 +233,13 @@ class MagWizardFlow:
     def can_fit(self) -> bool:
         """Fit is offered once the collection reaches the coverage target (the bar is
         full) with enough samples: a fit from fewer directions is refused or poor."""
-        if self.step != MagStep.COLLECTING:
-            return False
-        progress = self.progress()
-        return progress.target_reached and progress.samples >= self.settings.min_samples_to_fit
+        return self.can_fit_at(self.progress())
+
+    def can_fit_at(self, progress: MagProgress) -> bool:
+        """:attr:`can_fit` by ``progress`` (a panel shows the bar, the words and the
+        button of one progress: they never disagree)."""
+        return (self.step == MagStep.COLLECTING and progress.target_reached
+                and progress.samples >= self.settings.min_samples_to_fit)
 
     def progress(self) -> MagProgress:
         status = self.runtime.status(self.node)
