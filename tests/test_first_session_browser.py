@@ -66,6 +66,7 @@ from ahrs_mocap.server.scene import recording_panel
 from ahrs_mocap.server.scene.app_hook import attach_scene
 from ahrs_mocap.server.scene.connection_banner import BANNER_ID, DISCONNECTED_TEXT
 from ahrs_mocap.server.scene.live_scene import PREVIEW_BANNER
+from ahrs_mocap.server.scene.tpose_wizard_flow import TposeStep
 from ahrs_mocap.server.scene.viser_bridge import mount_viser, start_viser_server
 from ahrs_mocap.server.settings import ServeSettings
 from ahrs_mocap.server.simulation.simulated_person import TRUTH_QUATERNION_NAMES
@@ -224,9 +225,23 @@ def test_3b_heading_reset_waits_refuses_while_moving_then_taken_when_still(
                and session.runtime.body_calibration.tpose_status().moving_nodes,
                timeout_s=120, what=f"the subject moving in {MOTION_START}")
     click(page, "Reset heading")
-    see(page, "Heading reset: face the new forward and hold still", timeout_s=30)
-    see(page, "Heading reset refused", timeout_s=60)  # after the wait (10 s)
-    assert session.phase() in CONTINUOUS_MOTION
+    # the page asks for stillness while the server waits (10 s); the phase is read when
+    # the server refuses, not when the page shows it (seconds later on a busy machine)
+    flow = session.wizards.tpose.flow
+    asked: list[bool] = [False]
+    phase_at_refusal: list[str] = []
+
+    def refused() -> bool:
+        if flow.step == TposeStep.RESET_REFUSED:
+            phase_at_refusal.append(session.phase())
+            return True
+        asked[0] = asked[0] or page.get_by_text(
+            "Heading reset: face the new forward and hold still").count() > 0
+        return False
+
+    wait_until(refused, timeout_s=60, what="the heading reset refused")
+    assert asked[0] and phase_at_refusal[0] in CONTINUOUS_MOTION
+    see(page, "Heading reset refused", timeout_s=60)
     text = page.evaluate("() => document.body.innerText")
     assert "moving: " in text and "The heading in force is kept" in text
     assert session.calibration()["body"]["created"] == before["created"]
