@@ -10,7 +10,7 @@ and pixel statistics of screenshots.
 Typical use::
 
     with serve_in_thread(app) as base_url, chromium_page() as page:
-        page.goto(base_url + "/")
+        page.goto(base_url + SCENE_PAGE)
         wait_for_webgl(page)
         png = save_screenshot(page, "scene_loaded")
         assert non_blank_fraction(png) > 0.02
@@ -50,6 +50,12 @@ CHROMIUM_ARGS = (
 )
 #: Viewport of test pages, CSS pixels (SwiftShader's cost grows with the pixel count).
 VIEWPORT = {"width": 960, "height": 600}
+
+#: The scene's page at a fixed pixel ratio. On a slow machine viser lowers the render
+#: resolution by itself (its adaptive DPR: 1 -> 0.875 -> 0.75 within a minute with two
+#: busy cores), which moves every edge of the scene in a screenshot: two shots of one
+#: pose would differ, and a still scene would look moved.
+SCENE_PAGE = "/?fixedDpr=1"
 
 
 #: Whether the test running now is marked ``browser`` (set by conftest.py for every test;

@@ -34,6 +34,7 @@ import contextlib
 import csv
 import json
 import re
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,6 +43,7 @@ from typing import Any
 import httpx
 import pytest
 from browser_support import (
+    SCENE_PAGE,
     changed_fraction,
     chromium_page,
     dismiss_notifications,
@@ -121,7 +123,7 @@ def session(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Session]:
 @pytest.fixture(scope="module")
 def page(session: Session) -> Iterator[Any]:
     with chromium_page(viewport=VIEWPORT) as browser_page:
-        browser_page.goto(session.base_url + "/")
+        browser_page.goto(session.base_url + SCENE_PAGE)
         wait_for_webgl(browser_page)
         browser_page.get_by_role("button", name="Capture T-pose", exact=True).wait_for(
             timeout=120_000)
@@ -224,23 +226,29 @@ def test_3b_heading_reset_waits_refuses_while_moving_then_taken_when_still(
     wait_until(lambda: session.phase() == MOTION_START
                and session.runtime.body_calibration.tpose_status().moving_nodes,
                timeout_s=120, what=f"the subject moving in {MOTION_START}")
+    moving_at = (session.sim.now(), time.monotonic())
     click(page, "Reset heading")
+    clicked_at = (session.sim.now(), time.monotonic())
     # the page asks for stillness while the server waits (10 s); the phase is read when
     # the server refuses, not when the page shows it (seconds later on a busy machine)
     flow = session.wizards.tpose.flow
     asked: list[bool] = [False]
     phase_at_refusal: list[str] = []
+    times: list[tuple[float, float]] = []  # (simulation, host) at the refusal, s
 
     def refused() -> bool:
         if flow.step == TposeStep.RESET_REFUSED:
             phase_at_refusal.append(session.phase())
+            times.append((session.sim.now(), time.monotonic()))
             return True
         asked[0] = asked[0] or page.get_by_text(
             "Heading reset: face the new forward and hold still").count() > 0
         return False
 
     wait_until(refused, timeout_s=60, what="the heading reset refused")
-    assert asked[0] and phase_at_refusal[0] in CONTINUOUS_MOTION
+    assert asked[0] and phase_at_refusal[0] in CONTINUOUS_MOTION, (
+        f"refused in {phase_at_refusal[0]}: (simulation, host) s seen moving {moving_at}, "
+        f"clicked {clicked_at}, refused {times[0]}")
     see(page, "Heading reset refused", timeout_s=60)
     text = page.evaluate("() => document.body.innerText")
     assert "moving: " in text and "The heading in force is kept" in text

@@ -13,6 +13,7 @@ from typing import Any
 import httpx
 import pytest
 from browser_support import (
+    SCENE_PAGE,
     chromium_page,
     require_chromium,
     save_screenshot,
@@ -44,7 +45,7 @@ def test_outputs_switched_from_the_panel(tmp_path: Path) -> None:
     app = create_app(runtime, attach=[attach_scene])
     with osc_receiver() as (osc_port, recorder), serve_in_thread(app) as base_url, \
             chromium_page() as page:
-        page.goto(base_url + "/")
+        page.goto(base_url + SCENE_PAGE)
         wait_for_webgl(page)
         page.get_by_text("Outputs", exact=True).first.wait_for(timeout=120_000)
         fold_folder(page, "Outputs")  # folded at first: unfold

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import pytest
 from browser_support import (
+    SCENE_PAGE,
     changed_fraction,
     chromium_page,
     dismiss_notifications,
@@ -69,7 +70,7 @@ def app(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ReplayApp]:
 @pytest.fixture(scope="module")
 def page(app: ReplayApp) -> Iterator[Any]:
     with chromium_page(viewport={"width": 1100, "height": 760}) as browser_page:
-        browser_page.goto(app.base_url + "/")
+        browser_page.goto(app.base_url + SCENE_PAGE)
         wait_for_webgl(browser_page)
         browser_page.get_by_role("button", name="Start recording", exact=True).wait_for(
             timeout=120_000)

@@ -8,6 +8,7 @@ import urllib.request
 import pytest
 from app_client import AppClient
 from browser_support import (
+    SCENE_PAGE,
     chromium_page,
     non_blank_fraction,
     saturated_fraction,
@@ -152,7 +153,7 @@ def test_scene_loads_in_chromium_through_the_app_origin_only(app_and_bridge, vis
         sockets: list[str] = []
         page.on("request", lambda r: requests.append(r.url))
         page.on("websocket", lambda ws: sockets.append(ws.url))
-        page.goto(base_url + "/")
+        page.goto(base_url + SCENE_PAGE)
         wait_for_webgl(page)
         wait_until(lambda: len(viser_server.get_clients()) == 1, what="viser client via bridge")
         viser_server.scene.add_icosphere(

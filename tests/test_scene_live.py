@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 from browser_support import (
+    SCENE_PAGE,
     changed_fraction,
     chromium_page,
     dismiss_notifications,
@@ -310,7 +311,7 @@ def test_skeleton_is_drawn_and_moves_in_chromium(viser_server) -> None:
     app = FastAPI()
     mount_viser(app, viser_server)
     with serve_in_thread(app) as base_url, chromium_page() as page:
-        page.goto(base_url + "/")
+        page.goto(base_url + SCENE_PAGE)
         wait_for_webgl(page)
         page.get_by_text("5/5 connected").first.wait_for(timeout=60_000)
         view = (slice(None), slice(0, int(0.6 * page.viewport_size["width"])))  # not the panel

@@ -139,9 +139,9 @@ def wizard_app(
 
 def open_app(page: Any, base_url: str) -> None:
     """Load the scene page and wait for the panel to show the wizards."""
-    from browser_support import wait_for_webgl
+    from browser_support import SCENE_PAGE, wait_for_webgl
 
-    page.goto(base_url + "/")
+    page.goto(base_url + SCENE_PAGE)
     wait_for_webgl(page)
     page.get_by_text("T-pose calibration").first.wait_for(timeout=90_000)
 
