@@ -51,6 +51,9 @@ CHROMIUM_ARGS = (
 #: Viewport of test pages, CSS pixels (SwiftShader's cost grows with the pixel count).
 VIEWPORT = {"width": 960, "height": 600}
 
+#: How long the test servers keep an idle HTTP connection open, s (see serve_in_thread).
+KEEP_ALIVE_S = 600
+
 #: The scene's page at a fixed pixel ratio. On a slow machine viser lowers the render
 #: resolution by itself (its adaptive DPR: 1 -> 0.875 -> 0.75 within a minute with two
 #: busy cores), which moves every edge of the scene in a screenshot: two shots of one
@@ -95,7 +98,13 @@ def serve_in_thread(app: Any, *, timeout_s: float = 15.0, port: int | None = Non
     import uvicorn
 
     port = free_port() if port is None else port
-    config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning")
+    # a connection idle for uvicorn's keep-alive (5 s) is closed by the server; a request
+    # Playwright sends on it at that instant is reset (ECONNRESET, seen with a busy core)
+    # and, unlike a browser, Playwright's request context does not send it again. Tests
+    # pause longer than 5 s between requests (screenshots on a slow machine): keep idle
+    # connections for longer than any test.
+    config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning",
+                            timeout_keep_alive=KEEP_ALIVE_S)
     server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, name="uvicorn-test", daemon=True)
     thread.start()

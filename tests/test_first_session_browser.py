@@ -288,7 +288,14 @@ def test_4_magnetometer_wizard_early_fit_then_fit_accept_close(session: Session,
     # (the demo's heading aids may have fitted a node in the background already: the
     # wizard's own calibration is what is checked)
     click(page, "Start collecting")
-    node = next(n for n in runtime.nodes.names() if session.sim.in_hand(n))
+
+    def taken_in_hand() -> str | None:  # the flow asks the simulated person to take it off
+        return next((n for n in runtime.nodes.names() if session.sim.in_hand(n)), None)
+
+    wait_until(lambda: taken_in_hand() is not None, timeout_s=30,
+               what="a node taken in the hand")
+    node = taken_in_hand()
+    assert node is not None
     # too early for a fit: the button waits for the target and says so in plain words
     # (one look at the page: the words and the button of the same refresh, however fast
     # the coverage grows on a busy machine)
