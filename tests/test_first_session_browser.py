@@ -233,22 +233,21 @@ def test_3b_heading_reset_waits_refuses_while_moving_then_taken_when_still(
     # the server refuses, not when the page shows it (seconds later on a busy machine)
     flow = session.wizards.tpose.flow
     asked: list[bool] = [False]
-    phase_at_refusal: list[str] = []
-    times: list[tuple[float, float]] = []  # (simulation, host) at the refusal, s
+    refusal: list[tuple[str, float, float]] = []  # (phase, simulation s, host s) at it
 
     def refused() -> bool:
         if flow.step == TposeStep.RESET_REFUSED:
-            phase_at_refusal.append(session.phase())
-            times.append((session.sim.now(), time.monotonic()))
+            refusal.append((session.phase(), session.sim.now(), time.monotonic()))
             return True
         asked[0] = asked[0] or page.get_by_text(
             "Heading reset: face the new forward and hold still").count() > 0
         return False
 
     wait_until(refused, timeout_s=60, what="the heading reset refused")
-    assert asked[0] and phase_at_refusal[0] in CONTINUOUS_MOTION, (
-        f"refused in {phase_at_refusal[0]}: (simulation, host) s seen moving {moving_at}, "
-        f"clicked {clicked_at}, refused {times[0]}")
+    phase, *refused_at = refusal[0]
+    assert asked[0] and phase in CONTINUOUS_MOTION, (
+        f"refused in {phase}: (simulation, host) s seen moving {moving_at}, "
+        f"clicked {clicked_at}, refused {tuple(refused_at)}")
     see(page, "Heading reset refused", timeout_s=60)
     text = page.evaluate("() => document.body.innerText")
     assert "moving: " in text and "The heading in force is kept" in text
