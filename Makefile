@@ -63,12 +63,12 @@ lint: $(STAMP_TEST)
 # Two pytest-xdist workers, one test file each at a time (module fixtures built once), the
 # files with browser tests handed out first (tests/conftest.py). Most of the suite waits on
 # simulations running in real time, so two workers halve it on a 2-core machine.
-# The filters' numba kernels are compiled once first (into numba's on-disk cache), so the
-# two workers load them instead of each compiling them again.
+# The filters' numba kernels are compiled once first (into numba's on-disk cache, two
+# processes at once: scripts/compile_kernels.py), so the two workers load them instead of
+# each compiling them again.
 TEST_WORKERS ?= 2
 test: lint chromium blender
-	PYTHONSAFEPATH=1 $(BIN)/python -c "from ahrs_mocap.fusion import filters; \
-	  print(f'filter kernels compiled or loaded in {filters.warm_up():.1f} s')"
+	PYTHONSAFEPATH=1 $(BIN)/python scripts/compile_kernels.py
 	PYTHONSAFEPATH=1 $(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 # Three fresh clones of HEAD, `make test` in each, one core kept busy by another process
