@@ -57,10 +57,12 @@ KEEP_ALIVE_S = 600
 #: The scene's page at a fixed pixel ratio. On a slow machine viser lowers the render
 #: resolution by itself (its adaptive DPR: 1 -> 0.875 -> 0.75 within a minute with two
 #: busy cores), which moves every edge of the scene in a screenshot: two shots of one
-#: pose would differ, and a still scene would look moved. Fixed at viser's floor, 0.75
-#: (the ratio a busy machine ends at): at 1 a suite run with two pages rendering in
-#: software on a busy machine saw both pages stop changing for a minute.
-SCENE_PAGE = "/?fixedDpr=0.75"
+#: pose would differ, and a still scene would look moved. Fixed below viser's floor
+#: (0.75), at 0.5: the page renders in software, and every Playwright step waits for
+#: the page's main thread (the first-session tests took 200 s at 0.75, 164 s at 0.5 and
+#: 142 s at 0.25 on a quiet machine); at 1 a suite run with two pages rendering on a
+#: busy machine saw both pages stop changing for a minute.
+SCENE_PAGE = "/?fixedDpr=0.5"
 
 
 #: Whether the test running now is marked ``browser`` (set by conftest.py for every test;
