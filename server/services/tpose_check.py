@@ -3,7 +3,9 @@
 forward lean and the first knee bend that follow (:mod:`fusion.calibration_check`).
 
 A refused capture does not stay in force: the calibration in force before it comes back
-(and is saved again), or none (the skeleton returns to the preview).
+(and is saved again), or none (the skeleton returns to the preview). The verdict is
+shown (:meth:`TposeCheckWatch.info`) once that is done, so a client that reads the
+refusal finds the calibration before it in force and on disk.
 
 Runs on the processing thread, after every batch (:meth:`TposeCheckWatch.watch`).
 Orientations ``q_earth_sensor`` NWU; times host s.
@@ -55,6 +57,10 @@ class TposeCheckWatch:
         self._previous: NetworkCalibration | None = None
         self._lean_tried_at = 0.0
         self._watched_at = -WATCH_POLL_S
+        #: What :meth:`info` shows, one tuple (read by other threads): (the check, its
+        #: state and reason, the capture's creation time). A verdict is shown once its
+        #: consequence is done (a refused capture's predecessor back in force and saved).
+        self._shown: tuple[CalibrationCheck, str, str | None, str | None] | None = None
 
     def start(self, captured: NetworkCalibration, previous: NetworkCalibration | None,
               now: float) -> None:
@@ -67,17 +73,20 @@ class TposeCheckWatch:
         self._previous = previous
         self._lean_tried_at = 0.0
         self._watched_at = -WATCH_POLL_S
+        self._shown = (self._check, CHECKING, None, self._created)
 
     def forget(self) -> None:
         """No capture to check any more (the calibration was cleared)."""
         self._check = None
         self._previous = None
+        self._shown = None
 
     def info(self) -> BodyCheckInfo | None:
-        check = self._check
-        if check is None:
+        shown = self._shown
+        if shown is None:
             return None
-        return BodyCheckInfo(state=check.state, reason=check.reason, created=self._created,
+        check, state, reason, created = shown
+        return BodyCheckInfo(state=state, reason=reason, created=created,
                              knees_checked=list(check.knees_checked))
 
     def watch(self) -> None:
@@ -108,6 +117,7 @@ class TposeCheckWatch:
                 body.restore(self._previous)
             else:
                 log.info("T-pose capture accepted (the forward lean agrees)")
+            self._shown = (check, check.state, check.reason, self._created)
 
     def _look_for_lean(self, check: CalibrationCheck, now: float,
                        calibration: NetworkCalibration) -> None:
