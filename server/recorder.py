@@ -392,6 +392,8 @@ class Recorder:
         if not q_person_segments or self._body is None:
             self._sent_segments = {}
             return None
+        if q_person_segments is sent:  # the same mapping as the row before: no change
+            return {}
         changed: dict[str, list[float] | None] = {
             name: q.tolist() for name, q in q_person_segments.items() if sent.get(name) is not q}
         for name in sent:

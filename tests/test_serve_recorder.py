@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from polling import wait_for
 
+from ahrs_mocap.fusion.pose_plan import JointAngleTracker
 from ahrs_mocap.server.calibration_store import CalibrationStore, identity_file_stem
 from ahrs_mocap.server.recorder import RecordingRow
 from ahrs_mocap.server.recording_format import (
@@ -20,6 +21,7 @@ from ahrs_mocap.server.recording_format import (
     validate_recording_id,
 )
 from ahrs_mocap.server.recording_store import RecordingConflict, RecordingNotFound, RecordingStore
+from ahrs_mocap.server.runtime import load_body
 
 JOINTS = ["right_elbow_flexion", "right_knee_flexion"]
 
@@ -109,6 +111,46 @@ def test_joint_columns_follow_every_change_of_value_or_presence(tmp_path: Path) 
     with open(store.csv_path(rec.id), newline="") as f:
         rows = list(csv.DictReader(f))
     assert [{n: r[n] for n in names} for r in rows] == expected
+
+
+def test_joint_angles_from_segment_mappings_shared_changed_or_dropped(tmp_path: Path) -> None:
+    # the take's writer computes the joint angles from each row's segment orientations:
+    # the recorder sends only the segments whose array changed since the row before, and
+    # nothing for a row that carries the very mapping of the row before (a spare node's
+    # sample); a dropped segment is sent as dropped
+    body = load_body("five_node", height_m=1.75)
+    segments = list(body.segments)
+    rng = np.random.default_rng(11)
+
+    def turned() -> np.ndarray:
+        q = rng.normal(size=4)
+        return q / np.linalg.norm(q)
+
+    mapping = {name: turned() for name in segments}
+    store = RecordingStore(tmp_path)
+    joint_names = list(JointAngleTracker(body).update(mapping))
+    rec = store.start(start_host_time=100.0, joint_names=joint_names, body=body)
+    expected: list[dict[str, float]] = []
+    for i in range(400):
+        kind = i % 4
+        if kind == 1:  # one segment's orientation changed: a new mapping
+            mapping = {**mapping, segments[i % len(segments)]: turned()}
+        elif kind == 2 and i % 40 == 2:  # a segment dropped
+            mapping = {k: v for k, v in mapping.items() if k != segments[(i // 40) % 5]}
+        elif kind == 3 and len(mapping) < len(segments):  # back again
+            mapping = {**mapping, **{k: turned() for k in segments if k not in mapping}}
+        # kind 0 (and 2 otherwise): the same mapping object as the row before
+        r = row(i)
+        r.joints = {}
+        r.q_person_segments = mapping
+        rec.append(r)
+        expected.append(JointAngleTracker(body).update(mapping))  # from scratch
+    store.stop(rec.id)
+    with open(store.csv_path(rec.id), newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == len(expected)
+    for got, want in zip(rows, expected, strict=True):
+        assert {n: float(got[n]) for n in joint_names} == pytest.approx(want, abs=1e-4)
 
 
 @pytest.mark.parametrize("bad", ["..%2F..%2Fetc%2Fpasswd", "../../etc/passwd", "", "x",

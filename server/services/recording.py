@@ -172,7 +172,7 @@ class RecordingService:
         if queued:
             self._history_of(recorder).after_row(
                 node.spec.name, row=row, on_board=sample.mag_calibrated,
-                t=float(format(row_time - recorder.start_host_time, ".6f")))
+                t=row_time - recorder.start_host_time)
 
     def _row_filler(self) -> Callable[[list[RecordingRow]], None] | None:
         """The recorder hook of one take (writer thread): the subject's truth, when it

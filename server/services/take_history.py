@@ -106,6 +106,7 @@ class TakeHistory:
         snapshot = self._pending.pop(name, None)
         if snapshot is None:
             return
+        t = float(format(t, ".6f"))  # as the CSV's t column (formatted here, not per row)
         document = snapshot_document(snapshot, row=row, t=t,
                                      zero_host_time=self.recorder.start_host_time)
         document["mag_calibrated_on_board"] = on_board
