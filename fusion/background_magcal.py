@@ -48,8 +48,14 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ahrs_mocap.fusion import pose_plan as fq  # the same formulas on plain floats
 from ahrs_mocap.fusion import quaternion as quat
-from ahrs_mocap.fusion.gyro_magcal import GyroFitSettings, GyroIntegrator, fit_gyro_aided
+from ahrs_mocap.fusion.gyro_magcal import (
+    GyroFitSettings,
+    GyroIntegrator,
+    fit_gyro_aided,
+    three_floats,
+)
 from ahrs_mocap.fusion.magcal import (
     MagCalibration,
     MagCalibrationError,
@@ -163,17 +169,19 @@ class SharedField:
 
 
 def quiet_up(acc: ArrayLike, gyr: ArrayLike | None, settings: BackgroundSettings) -> FloatArray:
-    """Unit up direction (3,) in the sensor frame from ``acc`` when quiet, else NaN (3,)."""
-    a = np.asarray(acc, dtype=np.float64)
-    norm = float(np.linalg.norm(a))
+    """Unit up direction (3,) in the sensor frame from ``acc`` when quiet, else NaN (3,).
+    On floats: it runs for every sample kept, of every node."""
+    ax, ay, az = three_floats(acc)
+    norm = math.sqrt(ax * ax + ay * ay + az * az)
     moving = abs(norm - STANDARD_GRAVITY) > settings.quiet_acc_fraction * STANDARD_GRAVITY
-    if gyr is not None and float(np.linalg.norm(np.asarray(gyr, dtype=np.float64))) > \
-            settings.quiet_gyro_rad_s:
-        moving = True
+    if gyr is not None:
+        gx, gy, gz = three_floats(gyr)
+        if math.sqrt(gx * gx + gy * gy + gz * gz) > settings.quiet_gyro_rad_s:
+            moving = True
     if moving or norm == 0.0:
         return np.full(3, np.nan)
     # a node at rest reads +g along its up axis (specific force)
-    return a / norm
+    return np.array((ax / norm, ay / norm, az / norm))
 
 
 def calibration_quality(calibration: MagCalibration | None, raw: ArrayLike,
@@ -366,8 +374,8 @@ class BackgroundMagCalibrator:
     _q_gyro: list[FloatArray] = field(default_factory=list)
     _up_filter: list[FloatArray] = field(default_factory=list)
     _integrator: GyroIntegrator = field(default_factory=GyroIntegrator)
-    _last: FloatArray | None = None
-    _last_q: FloatArray | None = None
+    _last: tuple[float, float, float] | None = None  # the raw field of the last kept sample
+    _last_q: tuple[float, float, float, float] | None = None  # its q_gyro
     _since_fit: int = 0
     #: how a bank is evaluated: :func:`evaluate_bank` here, or the same function in
     #: another process (server.services.fit_process.FitProcess.evaluate)
@@ -398,11 +406,11 @@ class BackgroundMagCalibrator:
         gyroscope-aided fit (None: only the quiet samples' up). ``fit_allowed``: asked
         when a fit is due; False puts it off to the next sample kept (a CPU budget over
         many nodes: :class:`server.services.fit_budget.FitBudget`)."""
-        q_gyro = None if gyr is None else self._integrator.update(float(t), gyr)
+        q_gyro = None if gyr is None else self._integrator.advance(float(t), gyr)
         u = np.asarray(mag, dtype=np.float64)
         if u.shape != (3,):
             return None
-        ux, uy, uz = float(u[0]), float(u[1]), float(u[2])
+        ux, uy, uz = u.tolist()
         if not math.isfinite(ux + uy + uz):
             return None
         # the spacing test on floats (it runs for every sample; numpy's per-call cost on
@@ -411,24 +419,29 @@ class BackgroundMagCalibrator:
         last, last_q = self._last, self._last_q
         turned = False
         if q_gyro is not None and last_q is not None:
-            dot = abs(float(last_q[0] * q_gyro[0] + last_q[1] * q_gyro[1]
-                            + last_q[2] * q_gyro[2] + last_q[3] * q_gyro[3]))
+            dot = abs(last_q[0] * q_gyro[0] + last_q[1] * q_gyro[1]
+                      + last_q[2] * q_gyro[2] + last_q[3] * q_gyro[3])
             turned = 2.0 * math.acos(min(dot, 1.0)) >= math.radians(
                 self.settings.min_spacing_deg)
         if last is not None and not turned and math.sqrt(
                 (ux - last[0]) ** 2 + (uy - last[1]) ** 2 + (uz - last[2]) ** 2) < \
                 self.settings.min_spacing_ut:
             return None
-        self._last = u.copy()
+        self._last = (ux, uy, uz)
         self._last_q = q_gyro
         up = np.full(3, np.nan) if acc is None else quiet_up(acc, gyr, self.settings)
-        up_filter = up if q_earth_sensor is None else quat.rotate_inverse(
-            q_earth_sensor, np.array([0.0, 0.0, 1.0]))
+        if q_earth_sensor is None:
+            up_filter = up
+        else:
+            # the filter's up in the sensor frame, conj(q) * [0, e_z] * q (the formula of
+            # quat.rotate_inverse, on floats: numpy's cross products cost 40 us here)
+            w, x, y, z = np.asarray(q_earth_sensor, dtype=np.float64).tolist()
+            up_filter = np.array(fq.rotate((w, -x, -y, -z), (0.0, 0.0, 1.0)))
         self._raw.append(u.copy())
         self._up.append(up)
         self._t.append(float(t))
-        self._q_gyro.append(np.full(4, np.nan) if q_gyro is None else q_gyro)
-        self._up_filter.append(np.asarray(up_filter, dtype=np.float64))
+        self._q_gyro.append(np.full(4, np.nan) if q_gyro is None else np.array(q_gyro))
+        self._up_filter.append(up_filter)
         if len(self._raw) > self.settings.max_samples:
             del self._raw[0], self._up[0], self._t[0], self._q_gyro[0], self._up_filter[0]
         self._since_fit += 1

@@ -81,7 +81,11 @@ class GyroIntegrator:
 
     def update(self, t: float, gyr: ArrayLike) -> FloatArray:
         """Integrate the rate ``gyr`` (rad/s, sensor frame) up to ``t`` s; the new ``q``."""
-        wx, wy, wz = (float(c) for c in gyr)  # type: ignore[union-attr]
+        return np.array(self.advance(t, gyr))
+
+    def advance(self, t: float, gyr: ArrayLike) -> fq.Quaternion:
+        """:meth:`update` with the new ``q`` as 4 floats (no array made)."""
+        wx, wy, wz = three_floats(gyr)
         t = float(t)
         if self._t is not None and math.isfinite(wx + wy + wz):
             dt = t - self._t
@@ -94,7 +98,14 @@ class GyroIntegrator:
                 exp_r = (math.cos(0.5 * angle), k * rx, k * ry, k * rz)
                 self._q = fq.normalize(fq.multiply(self._q, exp_r))
         self._t = t
-        return np.array(self._q)
+        return self._q
+
+
+def three_floats(v: ArrayLike) -> tuple[float, float, float]:
+    """The 3 components of a vector as Python floats (an array's ``tolist``: a tenth of the
+    time of indexing it element by element); ValueError unless there are 3."""
+    x, y, z = v.tolist() if isinstance(v, np.ndarray) else v  # type: ignore[union-attr]
+    return float(x), float(y), float(z)
 
 
 def pair_indices(t: FloatArray, q_ref_sensor: FloatArray, settings: GyroFitSettings

@@ -8,12 +8,16 @@ import numpy as np
 
 from ahrs_mocap.fusion import quaternion as quat
 from ahrs_mocap.fusion.background_magcal import (
+    STANDARD_GRAVITY,
+    BackgroundMagCalibrator,
     BackgroundSettings,
     Quality,
     adoption_verdict,
     fit_hard_iron,
     heading_change_rad,
+    quiet_up,
 )
+from ahrs_mocap.fusion.gyro_magcal import GyroIntegrator
 from ahrs_mocap.fusion.hinge_heading import HingeHeadingEstimator, hinges_of
 from ahrs_mocap.fusion.magcal import MagCalibration
 
@@ -121,3 +125,42 @@ def test_a_capture_is_turned_into_the_new_fits_earth_frame_whatever_the_filter_b
         q_filter = quat.multiply(quat.yaw_quaternion(off), q_true)
         moment = turned(StillMoment(q_filter, raw), fit)
         assert math.degrees(quat.angle_between(moment.q_earth_sensor, q_true)) < 1e-4
+
+
+def test_the_feed_on_floats_banks_what_the_array_formulas_give() -> None:
+    # the calibrator's per-sample work runs on Python floats (scripts/bench_calibrator_feed.py):
+    # each banked sample's up directions and gyroscope orientation are those of the
+    # vectorised formulas, to rounding
+    rng = np.random.default_rng(3)
+    settings = BackgroundSettings()
+    calibrator = BackgroundMagCalibrator(name="n", settings=settings)
+    integrator = GyroIntegrator()
+    fed: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # acc, gyr, q of each kept
+    for i in range(400):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        quiet = i % 3 == 0
+        acc = (quat.rotate_inverse(q, np.array([0.0, 0.0, 9.81])) + rng.normal(0, 0.02, 3)
+               if quiet else rng.normal(0, 5, 3))
+        gyr = rng.normal(0, 0.01 if quiet else 2.0, 3)
+        mag = rng.normal(0, 40, 3)  # far from the last: every sample is kept
+        calibrator.feed(0.01 * i, mag, acc, gyr, q_earth_sensor=q, fit_allowed=lambda: False)
+        fed.append((acc, gyr, q))
+        integrator.update(0.01 * i, gyr)
+    raw, up = calibrator.bank()
+    assert len(raw) == 400
+    up_filter = np.array(calibrator._up_filter)
+    for k, (acc, gyr, q) in enumerate(fed):
+        norm = np.linalg.norm(acc)
+        still = (abs(norm - STANDARD_GRAVITY) <= settings.quiet_acc_fraction * STANDARD_GRAVITY
+                 and np.linalg.norm(gyr) <= settings.quiet_gyro_rad_s)
+        if still:
+            np.testing.assert_allclose(up[k], acc / norm, rtol=0, atol=1e-15)
+        else:
+            assert np.all(np.isnan(up[k]))
+        np.testing.assert_allclose(up[k], quiet_up(acc, gyr, settings), rtol=0, atol=0)
+        np.testing.assert_allclose(up_filter[k],
+                                   quat.rotate_inverse(q, np.array([0.0, 0.0, 1.0])),
+                                   rtol=0, atol=1e-15)
+    assert np.count_nonzero(np.isfinite(up[:, 0])) > 50  # both kinds were fed
+    np.testing.assert_array_equal(np.array(calibrator._q_gyro)[-1], integrator.q)

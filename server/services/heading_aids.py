@@ -19,7 +19,7 @@ moments). Units: uT, m/s^2, rad/s, host s.
 
 Threads: the processing thread hands the samples it took to the background calibrators
 through a :class:`~server.services.worker_thread.WorkerThread` (``heading-aids``), at
-most every HAND_OFF_INTERVAL_S (:meth:`hand_off`): their cost (a few tens of
+most every HAND_OFF_INTERVAL_S (:meth:`hand_off`): their cost (a few
 microseconds a sample, a fit of milliseconds to tens of milliseconds every 100 banked
 samples) never delays a pose, and all nodes' fits together keep within a CPU budget
 there (:class:`~server.services.fit_budget.FitBudget`: 15 % of a core; a fit over it
