@@ -22,7 +22,6 @@ import base64
 import contextlib
 import io
 import socket
-import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -31,6 +30,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pytest
 from numpy.typing import NDArray
+from serve_support import running_server
 
 if TYPE_CHECKING:
     from playwright.sync_api import Page
@@ -50,9 +50,6 @@ CHROMIUM_ARGS = (
 )
 #: Viewport of test pages, CSS pixels (SwiftShader's cost grows with the pixel count).
 VIEWPORT = {"width": 960, "height": 600}
-
-#: How long the test servers keep an idle HTTP connection open, s (see serve_in_thread).
-KEEP_ALIVE_S = 600
 
 #: The scene's page at a fixed pixel ratio. On a slow machine viser lowers the render
 #: resolution by itself (its adaptive DPR: 1 -> 0.875 -> 0.75 within a minute with two
@@ -91,37 +88,13 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-@contextlib.contextmanager
 def serve_in_thread(app: Any, *, timeout_s: float = 15.0, port: int | None = None
-                    ) -> Iterator[str]:
+                    ) -> contextlib.AbstractContextManager[str]:
     """Run an ASGI app under uvicorn on 127.0.0.1 (``port``, default a free one); yield
-    its base URL.
-
-    The server is always shut down (and its thread joined) on exit.
-    """
-    import uvicorn
-
-    port = free_port() if port is None else port
-    # a connection idle for uvicorn's keep-alive (5 s) is closed by the server; a request
-    # Playwright sends on it at that instant is reset (ECONNRESET, seen with a busy core)
-    # and, unlike a browser, Playwright's request context does not send it again. Tests
-    # pause longer than 5 s between requests (screenshots on a slow machine): keep idle
-    # connections for longer than any test.
-    config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning",
-                            timeout_keep_alive=KEEP_ALIVE_S)
-    server = uvicorn.Server(config)
-    thread = threading.Thread(target=server.run, name="uvicorn-test", daemon=True)
-    thread.start()
-    try:
-        deadline = time.monotonic() + timeout_s
-        while not server.started:
-            if not thread.is_alive() or time.monotonic() > deadline:
-                raise RuntimeError(f"uvicorn did not start on 127.0.0.1:{port}")
-            time.sleep(0.02)
-        yield f"http://127.0.0.1:{port}"
-    finally:
-        server.should_exit = True
-        thread.join(timeout=timeout_s)
+    its base URL (:func:`serve_support.running_server`: shut down and joined on exit),
+    with uvicorn's default websocket implementation, as ``mocap serve``."""
+    return running_server(app, timeout_s=timeout_s, port=0 if port is None else port,
+                          ws="auto")
 
 
 class _SharedBrowser:
