@@ -50,12 +50,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ahrs_mocap.fusion import pose_plan as fq  # the same formulas on plain floats
 from ahrs_mocap.fusion import quaternion as quat
-from ahrs_mocap.fusion.gyro_magcal import (
-    GyroFitSettings,
-    GyroIntegrator,
-    fit_gyro_aided,
-    three_floats,
-)
+from ahrs_mocap.fusion.gyro_magcal import GyroFitSettings, GyroIntegrator, fit_gyro_aided
 from ahrs_mocap.fusion.magcal import (
     MagCalibration,
     MagCalibrationError,
@@ -171,11 +166,11 @@ class SharedField:
 def quiet_up(acc: ArrayLike, gyr: ArrayLike | None, settings: BackgroundSettings) -> FloatArray:
     """Unit up direction (3,) in the sensor frame from ``acc`` when quiet, else NaN (3,).
     On floats: it runs for every sample kept, of every node."""
-    ax, ay, az = three_floats(acc)
+    ax, ay, az = fq.three_floats(acc)
     norm = math.sqrt(ax * ax + ay * ay + az * az)
     moving = abs(norm - STANDARD_GRAVITY) > settings.quiet_acc_fraction * STANDARD_GRAVITY
     if gyr is not None:
-        gx, gy, gz = three_floats(gyr)
+        gx, gy, gz = fq.three_floats(gyr)
         if math.sqrt(gx * gx + gy * gy + gz * gz) > settings.quiet_gyro_rad_s:
             moving = True
     if moving or norm == 0.0:
@@ -435,7 +430,7 @@ class BackgroundMagCalibrator:
         else:
             # the filter's up in the sensor frame, conj(q) * [0, e_z] * q (the formula of
             # quat.rotate_inverse, on floats: numpy's cross products cost 40 us here)
-            w, x, y, z = np.asarray(q_earth_sensor, dtype=np.float64).tolist()
+            w, x, y, z = fq.as_floats(q_earth_sensor, name="q_earth_sensor")
             up_filter = np.array(fq.rotate((w, -x, -y, -z), (0.0, 0.0, 1.0)))
         self._raw.append(u.copy())
         self._up.append(up)

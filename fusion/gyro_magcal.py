@@ -85,7 +85,7 @@ class GyroIntegrator:
 
     def advance(self, t: float, gyr: ArrayLike) -> fq.Quaternion:
         """:meth:`update` with the new ``q`` as 4 floats (no array made)."""
-        wx, wy, wz = three_floats(gyr)
+        wx, wy, wz = fq.three_floats(gyr)
         t = float(t)
         if self._t is not None and math.isfinite(wx + wy + wz):
             dt = t - self._t
@@ -99,13 +99,6 @@ class GyroIntegrator:
                 self._q = fq.normalize(fq.multiply(self._q, exp_r))
         self._t = t
         return self._q
-
-
-def three_floats(v: ArrayLike) -> tuple[float, float, float]:
-    """The 3 components of a vector as Python floats (an array's ``tolist``: a tenth of the
-    time of indexing it element by element); ValueError unless there are 3."""
-    x, y, z = v.tolist() if isinstance(v, np.ndarray) else v  # type: ignore[union-attr]
-    return float(x), float(y), float(z)
 
 
 def pair_indices(t: FloatArray, q_ref_sensor: FloatArray, settings: GyroFitSettings

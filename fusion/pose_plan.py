@@ -218,6 +218,13 @@ def as_floats(q: object, *, name: str) -> Quaternion:
     return tuple(arr.tolist())  # type: ignore[return-value]
 
 
+def three_floats(v: object) -> Vector:
+    """One vector as 3 floats (an array's ``tolist``: a tenth of the time of indexing it
+    element by element); ValueError unless there are 3."""
+    x, y, z = v.tolist() if isinstance(v, np.ndarray) else v  # type: ignore[attr-defined,misc]
+    return float(x), float(y), float(z)
+
+
 class JointAngleTracker:
     """Joint angles after each of a stream of updates, recomputing only what changed.
 
