@@ -57,7 +57,7 @@ blender:
 # The suite runs with PYTHONSAFEPATH=1: the repository root is not on sys.path, so only the
 # installed name (ahrs_mocap.server, ahrs_mocap.fusion) imports; ruff bans the bare names.
 lint: $(STAMP_TEST)
-	$(BIN)/ruff check fusion server tests
+	$(BIN)/ruff check fusion server tests scripts
 	$(BIN)/lint-imports
 
 # Two pytest-xdist workers, one test file each at a time (module fixtures built once), the
