@@ -115,15 +115,23 @@ class HingeHeadingEstimator:
     ``(delta, confidence)``; ``confidence`` 0..1 is how well the window determines
     ``delta``: for one axis the weighted length of the summed horizontal products per
     unit weight; for two axes the cost's curvature at the minimum per unit weight against
-    ``curvature_scale``, zero while a second minimum is nearly as deep (ambiguous)."""
+    ``curvature_scale``, zero while a second minimum is nearly as deep (ambiguous).
+    Both are solved again at most every ``solve_interval_s`` of ``dt``, held between."""
 
     spec: HingeSpec
     time_constant_s: float = 4.0
     curvature_scale: float = 0.05
+    #: s: ``delta`` and ``confidence`` are solved from the window at most this often
+    #: (the sums are updated at every call); 0 solves at every call. The window spans
+    #: seconds, so a solve every 20 ms follows it, and the two-axis solve (a grid search,
+    #: about 25 us) then costs one pose in five at 240 poses a second
+    solve_interval_s: float = 0.02
     delta: float = 0.0
     confidence: float = 0.0
     #: [weight, A, B, Saa, Sab, Sbb, Sae, Sbe, See]
     _s: list[float] = field(default_factory=lambda: [0.0] * 9)
+    #: s of ``dt`` since the last solve (infinite before the first: it solves at once)
+    _since_solve: float = math.inf
     #: the spec's parent and child axes as floats (the update works on plain floats,
     #: fusion.pose_plan: numpy's per-call cost on 3-vectors is many times the arithmetic)
     _axes: tuple[fq.Vector, fq.Vector] = field(init=False)
@@ -142,10 +150,15 @@ class HingeHeadingEstimator:
         b = u[1] * v[0] - u[0] * v[1]
         e = u[2] * v[2] - spec.k
         # exponential window: every sum decays by exp(-dt / tau) per step
-        decay = math.exp(-max(float(dt), 0.0) / self.time_constant_s)
+        dt = max(float(dt), 0.0)
+        decay = math.exp(-dt / self.time_constant_s)
         sums = self._s
         for index, term in enumerate((1.0, a, b, a * a, a * b, b * b, a * e, b * e, e * e)):
             sums[index] = sums[index] * decay + term
+        self._since_solve += dt
+        if self._since_solve < self.solve_interval_s:
+            return self.delta, self.confidence  # solved less than solve_interval_s ago
+        self._since_solve = 0.0
         if spec.kind == "one_axis":
             self._solve_one_axis()
         else:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from ahrs_mocap.fusion import quaternion as quat
 from ahrs_mocap.fusion.background_magcal import (
@@ -109,6 +110,38 @@ def test_two_axis_elbow_estimates_the_heading_offset_while_it_flexes() -> None:
         delta, confidence = estimator.update(q_upper, q_fore, 0.01)
     assert abs(math.degrees(delta - offset)) < 0.5
     assert confidence > 0.2
+
+
+def test_the_hinge_estimate_solved_every_20_ms_is_the_every_call_estimate_held() -> None:
+    """Every call updates the window; the solve runs when 20 ms of dt have gone by and
+    gives what solving at every call gives then; between two solves the estimate holds."""
+    for segment in ("right_forearm", "right_shank"):
+        spec = _hinge(segment)
+        held = HingeHeadingEstimator(spec)
+        every = HingeHeadingEstimator(spec, solve_interval_s=0.0)
+        offset = math.radians(25.0)
+        solves = 0
+        last = (0.0, 0.0)
+        for k in range(960):  # 4 s at 240 poses a second
+            t = k / 240
+            q_upper = quat.from_rotation_vector([0.8, 0.3 * math.sin(t), 0.0])
+            # flexion, and for the elbow pronation too (the knee has one axis)
+            pronation = 0.8 * math.sin(t) if segment == "right_forearm" else 0.0
+            joint = quat.multiply(
+                quat.from_rotation_vector([0.0, 1.2 * (1 + math.sin(3 * t)), 0.0]),
+                quat.from_rotation_vector([0.0, 0.0, pronation]))
+            q_child = quat.multiply(quat.yaw_quaternion(-offset), quat.multiply(q_upper, joint))
+            dt = 0.0 if k == 0 else 1 / 240
+            exact = every.update(q_upper, q_child, dt)
+            got = held.update(q_upper, q_child, dt)
+            if k % 5 == 0:  # 5 / 240 s = 20.8 ms: the calls that solve
+                assert got == pytest.approx(exact, abs=1e-12)
+                solves += 1
+            else:
+                assert got == last
+            last = got
+        assert solves == 192
+        assert abs(math.degrees(held.delta - offset)) < 0.5
 
 
 def test_a_capture_is_turned_into_the_new_fits_earth_frame_whatever_the_filter_believed() -> None:
