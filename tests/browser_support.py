@@ -146,7 +146,10 @@ def chromium_page(*, viewport: dict[str, int] | None = None) -> Iterator[Page]:
     ``viewport``: ``{"width": W, "height": H}`` CSS pixels, default :data:`VIEWPORT`.
 
     Skips the test when Chromium or playwright is missing. Console errors are kept in
-    ``page.console_errors`` (a list of str) for assertions and failure messages.
+    ``page.console_errors`` (a list of str) for assertions and failure messages, and the
+    page's websockets opening and closing in ``page.websocket_events`` (a list of str,
+    each with the time since the page opened); a failing test shows both
+    (tests/conftest.py).
     """
     require_chromium()
     context = _shared_browser.get().new_context(
@@ -157,9 +160,27 @@ def chromium_page(*, viewport: dict[str, int] | None = None) -> Iterator[Page]:
         errors: list[str] = []
         page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
         page.console_errors = errors  # type: ignore[attr-defined]
+        page.websocket_events = _follow_websockets(page)  # type: ignore[attr-defined]
         yield page
     finally:
         context.close()
+
+
+def _follow_websockets(page: Page) -> list[str]:
+    """A list that gets a line each time one of ``page``'s websockets opens or closes."""
+    opened = time.monotonic()
+    events: list[str] = []
+
+    def note(text: str) -> None:
+        events.append(f"{time.monotonic() - opened:7.1f} s  {text}")
+
+    def on_websocket(ws: Any) -> None:
+        note(f"open {ws.url}")
+        ws.on("close", lambda _ws: note(f"closed {ws.url}"))
+        ws.on("socketerror", lambda error: note(f"error {ws.url}: {error}"))
+
+    page.on("websocket", on_websocket)
+    return events
 
 
 def webgl_context_exists(page: Page) -> bool:

@@ -53,6 +53,24 @@ def pytest_runtest_setup(item: pytest.Item) -> None:
         browser_support.close_shared_browser()
 
 
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) -> Iterator[None]:
+    """A failing test with a browser page (a ``page`` fixture of browser_support's
+    ``chromium_page``) reports the page's console errors and websocket events: whether
+    the scene's websocket closed, reopened or stayed open while the panel stopped changing
+    tells a dropped connection from a server that stopped sending."""
+    outcome = yield
+    report = outcome.get_result()
+    if not report.failed:
+        return
+    page = getattr(item, "funcargs", {}).get("page")
+    for attribute, title in (("websocket_events", "browser websockets"),
+                             ("console_errors", "browser console errors")):
+        lines = getattr(page, attribute, None)
+        if lines is not None:
+            report.sections.append((title, "\n".join(lines[-40:]) or "(none)"))
+
+
 def pytest_sessionfinish(session: pytest.Session) -> None:
     import browser_support
 
