@@ -23,6 +23,7 @@ from typing import Any, TypeVar
 
 from ahrs_mocap.server.domain_errors import PipelineBusy
 from ahrs_mocap.server.links.sample import Message
+from ahrs_mocap.server.os_thread_name import name_os_thread
 
 log = logging.getLogger(__name__)
 
@@ -131,6 +132,7 @@ class PipelineThread:
     # ------------------------------------------------------------------ the thread
 
     def _loop(self) -> None:
+        name_os_thread()
         get = self._queue.get
         while True:
             timeout = self._wait_s()

@@ -47,6 +47,7 @@ import numpy as np
 
 from ahrs_mocap.fusion.body import BodyModel
 from ahrs_mocap.server.atomic_files import write_json_atomic
+from ahrs_mocap.server.os_thread_name import name_os_thread
 from ahrs_mocap.server.record_writer import CsvOpener, PackedRow, open_for_append, start_writer
 from ahrs_mocap.server.recording_format import (
     column_descriptions,
@@ -288,6 +289,7 @@ class Recorder:
     # -- writer thread --------------------------------------------------------------
 
     def _write_loop(self) -> None:
+        name_os_thread()
         stop = False
         next_write = 0.0
         try:

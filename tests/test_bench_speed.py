@@ -178,6 +178,10 @@ def test_end_to_end_smoke(tmp_path: Path) -> None:
     assert d["stages"]["frames"] >= 0.9 * result.frames_matched
     assert list(stages) == [*STAGES, "total"]
     assert stages["total"]["p50"] == pytest.approx(result.latency_ms["p50"], abs=1.0)
+    # the server's threads by their names, the pipeline and the port reader at work
+    threads = {t["name"]: t for t in d["server_threads"]}
+    for name in ("mocap-pipeline", "port-reader"):
+        assert threads[name]["cpu_percent"] > 0.0, d["server_threads"]
     # the simulator's log holds both nodes' sample frames
     records = read_log(tmp_path / "frames.log")
     assert set(np.unique(records["node"]).tolist()) == {0, 1}

@@ -47,6 +47,7 @@ from ahrs_mocap.server.bench.case_processes import (
 from ahrs_mocap.server.bench.latency_client import PoseLog, PoseStreamClient, match_latencies
 from ahrs_mocap.server.bench.process_stats import ProcessSampler, ProcessStats
 from ahrs_mocap.server.bench.pty_writer import read_log
+from ahrs_mocap.server.bench.thread_cpu import ThreadCpu
 
 Progress = Callable[[str], None]
 
@@ -95,6 +96,9 @@ class CaseResult:
     notes: list[str] = field(default_factory=list)
     outputs: dict[str, Any] | None = None  # output_receivers.OutputFigures, when on
     stages: dict[str, Any] | None = None  # stage_profile.StageProfile, with stage_trace
+    #: CPU of the server's threads in the window, by name, busiest first
+    #: (thread_cpu.ThreadShare as dicts; the helper processes are not in it)
+    server_threads: list[dict[str, Any]] = field(default_factory=list)
     tree: str = ""  # the server's work tree ("" = this one)
     #: Raw latencies (ns) of the matched frames, rate-0 and display, for pooling runs
     #: (not in to_dict).
@@ -212,6 +216,7 @@ def run_case(settings: CaseSettings, *, progress: Progress | None = None,
             "simulator": ProcessSampler(simulator.pid).start(),
             "client": ProcessSampler(os.getpid()).start(),
         }
+        server_threads = ThreadCpu(server.pid).start()
         if settings.profile_dir is not None:
             settings.profile_dir.mkdir(parents=True, exist_ok=True)
             for what, pid in (("server", server.pid), ("simulator", simulator.pid)):
@@ -233,6 +238,7 @@ def run_case(settings: CaseSettings, *, progress: Progress | None = None,
             time.sleep(min(0.5, max(0.0, t_end - now)))
         t1_ns = time.monotonic_ns()
         stats = {k: s.stop() for k, s in samplers.items()}
+        thread_shares = [asdict(share) for share in server_threads.stop()]
         nodes_after = get_json(base, "/api/nodes")
         if receivers is not None:
             outputs = asdict(receivers.end_window(get_json(base, "/api/outputs")))
@@ -270,6 +276,7 @@ def run_case(settings: CaseSettings, *, progress: Progress | None = None,
         result = _analyse(settings, names, work, log, (t0_ns, t1_ns), nodes_before,
                           nodes_after, stats, tpose, poses, pose_bytes, status, notes)
         result.outputs = outputs
+        result.server_threads = thread_shares
         result.tree = "" if settings.server_tree is None else str(settings.server_tree)
         _add_display(result, records_names=(work, names), log=display_log,
                      window=(t0_ns, t1_ns), poses=display_poses)

@@ -320,6 +320,8 @@ def filter_table(block: dict[str, Any]) -> str:
 
 
 def e2e_table(cases: list[dict[str, Any]], title: str) -> str:
+    from ahrs_mocap.server.bench.thread_cpu import shares_line
+
     head = (f"{'case':<9}{'p50':>8}{'p95':>8}{'p99':>8}{'max':>8}{'lost':>6}{'unm.':>6}"
             f"{'written':>9}{'poses/s':>9}{'srv CPU%':>9}{'srv MiB':>8}{'sim CPU%':>9}"
             f"{'sim MiB':>8}{'sim lag99':>10}{'srv us/smp':>11}  load")
@@ -351,6 +353,9 @@ def e2e_table(cases: list[dict[str, Any]], title: str) -> str:
                          f"messages/s")
         if c.get("outputs"):
             lines.append("          " + outputs_line(c["outputs"]))
+        if c.get("server_threads"):
+            lines.append("          server threads, % of a core: "
+                         + shares_line(c["server_threads"]))
     return "\n".join(lines)
 
 

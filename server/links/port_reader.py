@@ -32,6 +32,8 @@ from typing import Any
 
 import serial
 
+from ahrs_mocap.server.os_thread_name import name_os_thread
+
 log = logging.getLogger(__name__)
 
 #: Largest read from a port in one call, bytes.
@@ -183,6 +185,7 @@ class PortReader:
     # ------------------------------------------------------------------ reader thread
 
     def _run(self) -> None:
+        name_os_thread()
         selector = self._selector
         assert selector is not None
         next_silence_check = time.monotonic() + POLL_INTERVAL_S

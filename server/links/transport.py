@@ -64,6 +64,7 @@ from ahrs_mocap.server.links.port_urls import open_port
 from ahrs_mocap.server.links.protocol_check import ProtocolCheck
 from ahrs_mocap.server.links.protocols import get_protocol
 from ahrs_mocap.server.links.sample import Ack, Identity, Message, ParserCounters, Sample, Status
+from ahrs_mocap.server.os_thread_name import name_os_thread
 
 log = logging.getLogger(__name__)
 
@@ -322,6 +323,7 @@ class NodeLink:
     # ------------------------------------------------------------------ reader thread
 
     def _run(self) -> None:
+        name_os_thread()
         first, longest = self.reconnect_backoff_s
         backoff = first
         ever_open = False

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from ahrs_mocap.server.domain_errors import InvalidRequestError, NotFoundError
+from ahrs_mocap.server.os_thread_name import name_os_thread
 from ahrs_mocap.server.outputs.address import AddressError, parse_host_port
 from ahrs_mocap.server.outputs.lsl_clock import source_id
 from ahrs_mocap.server.outputs.lsl_pose import STREAM_TYPE as POSE_TYPE
@@ -226,6 +227,7 @@ class OutputsService:
     # ------------------------------------------------------------------ outputs thread
 
     def _run(self) -> None:
+        name_os_thread()
         refreshed = 0.0
         while True:
             self._wake.wait(REFRESH_S)

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from ahrs_mocap.server.os_thread_name import name_os_thread
 from ahrs_mocap.server.scene.scene_framing import BodyPoseLike
 
 logger = logging.getLogger(__name__)
@@ -70,6 +71,7 @@ class DisplayLoop:
 
     def _loop(self, get_pose: PoseSource, get_node_axes: NodeAxesSource | None,
               is_watched: Callable[[], bool] | None, period_s: float) -> None:
+        name_os_thread()
         last: tuple[object, object] = (None, None)
         next_frame = time.monotonic()
         while not self._stop.is_set():

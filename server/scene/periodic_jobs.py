@@ -16,6 +16,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from ahrs_mocap.server.os_thread_name import name_os_thread
+
 log = logging.getLogger(__name__)
 
 
@@ -47,6 +49,7 @@ class PeriodicJobs:
         self._thread.start()
 
     def _run(self) -> None:
+        name_os_thread()
         due = [time.monotonic()] * len(self._jobs)
         tick = min(job.period_s for job in self._jobs)
         while not self._stop.wait(tick):

@@ -22,6 +22,8 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from ahrs_mocap.server.os_thread_name import name_os_thread
+
 log = logging.getLogger(__name__)
 
 Job = tuple[Callable[..., Any], tuple[Any, ...]]
@@ -100,6 +102,7 @@ class WorkerThread:
         return self._done >= target or not self.running
 
     def _loop(self) -> None:
+        name_os_thread()
         while True:
             job = self._queue.get()
             if job is None:
