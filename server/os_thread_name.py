@@ -16,12 +16,12 @@ import threading
 MAX_NAME_BYTES = 15
 
 
-def name_os_thread(name: str | None = None) -> None:
-    """Name the calling thread ``name`` (default: its ``threading`` name) for the OS."""
+def name_os_thread() -> None:
+    """Give the calling thread's ``threading`` name to the OS."""
     if not sys.platform.startswith("linux"):
         return
     thread = threading.current_thread()
-    text = (name if name is not None else thread.name).encode("utf-8", "replace")
+    text = thread.name.encode("utf-8", "replace")
     with contextlib.suppress(OSError):
         with open(f"/proc/self/task/{thread.native_id}/comm", "wb") as comm:
             comm.write(text[:MAX_NAME_BYTES])
